@@ -26,8 +26,11 @@ class Estimate:
     solver, solver_status, iterations, time_s : what solved it, its status, its iterations and
         the wall time of the solve [s].
     t : (n_t,) times of ``loads`` and ``fitted_moments`` [s].
-    loads : (n_t, n_axles) identified time-varying axle loads [N] (Method II), NaN while an
-        axle is off the span; None for Method I.
+    loads : (n_t, n_axles) identified time-varying axle loads [N] at the times ``t`` (Method II),
+        NaN while an axle is off the span; None for Method I.
+    interval_loads : (n_t, n_axles) the unknowns Method II solves for: P_j, the load held over
+        [t_j, t_{j+1}) (:mod:`bwim.statespace`); ``loads`` is
+        :func:`bwim.statespace.loads_at_samples` of them.  Bounds apply to these.
     fitted_moments : (n_t, k) the model's moments at the estimate [N m].
     info : method-specific extras (lambda, USC iterations, ...).
     """
@@ -42,6 +45,7 @@ class Estimate:
     loads: np.ndarray | None = None
     fitted_moments: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+    interval_loads: np.ndarray | None = None
 
     @property
     def gross_weight(self) -> float:

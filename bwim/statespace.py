@@ -444,6 +444,33 @@ def record_stages(problem, record, model: "StateSpaceModel", load_position: str 
     return model.stages(pos, active=active)
 
 
+def loads_at_samples(interval_loads, active=None) -> np.ndarray:
+    """Axle loads at the sample times t_j from the loads held over the intervals [N].
+
+    ``P_j`` (the unknown of DP and MHE) is the mean load over ``[t_j, t_{j+1})``, i.e. the force
+    at ``t_j + h/2`` to O(h^2).  Reported at ``t_j`` as it stands it lags by half a sample, which
+    is 0.39 rad of phase for a 25 Hz load at 200 Hz (1.2-1.5 % load error, Eq. 3.86, on
+    ``problems/two_moving_forces.toml`` before any noise).  The force at ``t_j`` is, to O(h^2),
+    the mean of the two intervals that meet there::
+
+        P(t_j) = (P_{j-1} + P_j) / 2,
+
+    and ``P_j`` itself at an axle's first sample on the span (``P_{j-1}`` does not exist).
+    NaN (axle off the span) stays NaN.  ``active`` (N, a) marks the intervals whose loads are
+    unknowns; by default the finite entries.
+    """
+    P = np.asarray(interval_loads, dtype=float)
+    if P.ndim != 2:
+        raise ValueError(f"interval loads must be an (N, n_axles) array, got shape {P.shape}")
+    ok = np.isfinite(P) if active is None else np.asarray(active, dtype=bool)
+    if ok.shape != P.shape:
+        raise ValueError(f"active must have the shape of the loads {P.shape}, got {ok.shape}")
+    out = np.where(ok, P, np.nan)
+    both = ok[1:] & ok[:-1]
+    out[1:][both] = 0.5 * (P[1:][both] + P[:-1][both])
+    return out
+
+
 # ---------------------------------------------------------------------- BLAS threads
 def _openblas_controls():
     """(get, set) pairs of every OpenBLAS loaded in this process (NumPy's and SciPy's)."""

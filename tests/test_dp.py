@@ -179,7 +179,9 @@ def test_loads_are_nan_off_the_span_and_weights_are_time_averages():
     pos = 15.0 * rec.t[:, None] - np.array([0.0, 3.0])[None, :]
     on = (pos > 0) & (pos < 20.0)
     np.testing.assert_array_equal(np.isfinite(est.loads), on)
-    np.testing.assert_allclose(est.axle_weights, np.nanmean(est.loads, axis=0))   # Eq. 3.87
+    # Eq. 3.87 averages the interval loads P_j; the loads reported at the samples differ from them
+    # by the interpolation only (half an end value in the sum)
+    np.testing.assert_allclose(est.axle_weights, np.nanmean(est.loads, axis=0), rtol=1e-3)
     assert est.info["lambda"] == 1e-2 and est.info["lambda_selection"] == "given"
 
 

@@ -278,7 +278,8 @@ def test_nonnegative_loads_respect_the_bound_without_growing_the_weight_error():
     kw = dict(method="mhe", regularization=1e-3, window="0.3 s", solver="osqp")
     free = api.identify(prob, rec, **kw)
     bounded = api.identify(prob, rec, nonnegative=True, **kw)
-    assert np.nanmin(free.loads[:, 0]) < -0.1 * true_w[0]             # negative at entry
+    assert np.nanmin(free.interval_loads[:, 0]) < -0.1 * true_w[0]    # negative at entry
+    assert np.nanmin(bounded.interval_loads) >= -1e-9 * true_w.max()
     assert np.nanmin(bounded.loads) >= -1e-9 * true_w.max()
     err_free = np.abs(100 * (free.axle_weights / true_w - 1))
     err_bounded = np.abs(100 * (bounded.axle_weights / true_w - 1))

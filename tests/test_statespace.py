@@ -6,7 +6,7 @@ import pytest
 import scipy.linalg
 
 from bwim.bridge import Beam, BridgeParameters
-from bwim.statespace import StateSpaceModel, zoh_discretise
+from bwim.statespace import StateSpaceModel, loads_at_samples, zoh_discretise
 
 PARAMS = BridgeParameters(span=30.0, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
                           damping_ratio=0.02, elements=10)
@@ -170,3 +170,32 @@ def test_load_penalty_rejects_nonpositive_lambda():
     model = StateSpaceModel(PARAMS, SENSORS, H)
     with pytest.raises(ValueError, match="lambda"):
         model.load_penalty(0.0)
+
+
+def test_loads_at_samples_recovers_a_linear_force_from_its_interval_means_exactly():
+    # P_j = mean of f over [t_j, t_j + h) is f(t_j + h/2) for a linear f: the average of two
+    # neighbouring intervals is then f(t_j) exactly; the first sample keeps P_j (h/2 ahead)
+    h = 0.005
+    t = np.arange(40) * h
+    f = lambda tt: 2.0e4 + 3.0e5 * tt
+    active = np.zeros((40, 2), dtype=bool)
+    active[5:30, 0] = True
+    active[12:40, 1] = True
+    interval = np.where(active, f(t + h / 2)[:, None], np.nan)
+    got = loads_at_samples(interval, active)
+    assert np.array_equal(np.isfinite(got), active)
+    for i, first in ((0, 5), (1, 12)):
+        on = np.flatnonzero(active[:, i])
+        np.testing.assert_allclose(got[on[1:], i], f(t[on[1:]]), rtol=1e-14)
+        assert got[first, i] == interval[first, i]
+
+
+def test_loads_at_samples_cuts_the_half_sample_lag_error_of_a_25_hz_force_to_a_quarter():
+    h = 1 / 200
+    t = np.arange(200) * h
+    w = 2 * np.pi * 25
+    f = lambda tt: 1.0 + 0.05 * np.sin(w * tt)
+    interval = ((np.cos(w * t) - np.cos(w * (t + h))) * 0.05 / (w * h) + 1.0)[:, None]  # exact means
+    lag = np.linalg.norm(interval[:, 0] - f(t))
+    fixed = np.linalg.norm(loads_at_samples(interval)[1:, 0] - f(t[1:]))
+    assert fixed < 0.3 * lag      # 0.26: the phase error goes, an amplitude error cos(w h / 2) stays

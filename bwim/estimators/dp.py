@@ -53,7 +53,7 @@ import scipy.linalg
 from scipy.interpolate import CubicSpline
 
 from ..estimate import Estimate, SolveError
-from ..statespace import (LOAD_POSITIONS, Stages, StateSpaceModel, axle_positions,
+from ..statespace import (LOAD_POSITIONS, Stages, StateSpaceModel, axle_positions, loads_at_samples,
                           model_for_problem, record_stages, single_threaded, uniform_record)
 
 DEFAULT_LAMBDA_GRID = np.logspace(-6, 2, 25)
@@ -525,6 +525,45 @@ def solve_dense(Phi, moments, rho: float, moment_scale: float = 1.0):
     return sol
 
 
+def gaussian_prior_loads(Phi, moments, noise_variance, prior_covariance, static_basis):
+    """Posterior mean of the loads for a Gaussian prior on their dynamic part (dense; for bounds).
+
+    The model ``Z = Phi P + e``, ``e ~ N(0, diag(noise_variance))`` (one variance per stacked
+    row [N^2 m^2]), ``P = B c + P_d`` with the static part ``c`` unpenalised (a flat prior; ``B``
+    = ``static_basis``, (n_unknowns, n_c), e.g. one column of ones per axle) and the dynamic part
+    ``P_d ~ N(0, C)`` (``prior_covariance`` [N^2]).  With ``S = Phi C Phi^T + diag(noise)``::
+
+        c   = (B^T Phi^T S^-1 Phi B)^-1 B^T Phi^T S^-1 Z     (generalised least squares)
+        P_d = C Phi^T S^-1 (Z - Phi B c),    P = B c + P_d
+
+    For ``C = sigma^2 I`` and equal noise ``s^2`` this is DP+USC's fixed point with
+    ``rho = s^2 / sigma^2``: the USC penalty ``rho ||(I - Pi) P||^2`` is ``rho ||P_d||^2``
+    minimised over c.  Other C show what a different regularisation (a smoothness or spectral
+    prior) could extract from the same record; ``scripts/two_forces_bound.py`` uses it so.
+    O(n_z^3): for checks and studies, not for long records.
+    """
+    Phi = np.asarray(Phi, dtype=float)
+    z = np.asarray(moments, dtype=float).reshape(-1)
+    noise = np.broadcast_to(np.asarray(noise_variance, dtype=float), z.shape)
+    C = np.asarray(prior_covariance, dtype=float)
+    B = np.asarray(static_basis, dtype=float)
+    n = Phi.shape[1]
+    if Phi.shape[0] != z.size:
+        raise ValueError(f"gaussian_prior_loads: Phi has {Phi.shape[0]} rows, moments {z.size} values")
+    if C.shape != (n, n) or B.ndim != 2 or B.shape[0] != n:
+        raise ValueError(f"gaussian_prior_loads: prior_covariance must be ({n}, {n}) and static_basis "
+                         f"({n}, n_c); got {C.shape} and {B.shape}")
+    if not np.all(noise > 0):
+        raise ValueError("gaussian_prior_loads: noise_variance must be positive")
+    S = Phi @ C @ Phi.T + np.diag(noise)
+    cho = scipy.linalg.cho_factor(S)
+    PB = Phi @ B
+    SiPB = scipy.linalg.cho_solve(cho, PB)
+    c = np.linalg.solve(PB.T @ SiPB, SiPB.T @ z)
+    p_d = C @ (Phi.T @ scipy.linalg.cho_solve(cho, z - PB @ c))
+    return B @ c + p_d
+
+
 # ====================================================================== the estimator
 def _as_bool(name, value):
     if isinstance(value, bool):
@@ -603,13 +642,14 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
         puts the load v h/2 behind where it is (0.1 m at 40 m/s): the model's moments are then
         1.1 % off the forward model's instead of 0.23 %, and the front/rear split of the static
         weights ~5 % off instead of < 0.5 %.  Either way ``P_j`` stands for the load over
-        [t_j, t_{j+1}) and is reported at sample j.
+        [t_j, t_{j+1}); ``loads`` gives the force at t_j from it (:func:`loads_at_samples`).
 
     Returns
     -------
     Estimate
-        ``loads`` (N, a) [N] at the record's samples (P_j, NaN while axle i is off the span),
-        ``axle_weights`` by Eq. 3.87, ``fitted_moments``, and ``info`` with ``lambda``,
+        ``loads`` (N, a) [N] at the record's sample times (:func:`bwim.statespace.loads_at_samples`
+        of the interval loads P_j; NaN while axle i is off the span), ``axle_weights`` by
+        Eq. 3.87 of the P_j, ``fitted_moments``, and ``info`` with ``lambda``,
         ``lambda_selection``, ``rho_m2``, ``usc_iterations``, ``usc_delta``, ``modes``, ...
 
     Raises
@@ -712,7 +752,8 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
                  "samples_on_span": stages.active.sum(axis=0).tolist()})
     return Estimate(method="dp-usc" if usc else "dp", axle_weights=weights, solver="dp-riccati",
                     solver_status=status, iterations=iterations,
-                    time_s=time.perf_counter() - t_start, t=t, loads=loads,
+                    time_s=time.perf_counter() - t_start, t=t,
+                    loads=loads_at_samples(loads, stages.active), interval_loads=loads,
                     fitted_moments=fitted, info=info)
 
 

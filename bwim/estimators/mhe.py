@@ -105,8 +105,8 @@ import numpy as np
 import scipy.linalg
 
 from ..estimate import Estimate, SolveError
-from ..statespace import (LOAD_POSITIONS, Stages, model_for_problem, record_stages,
-                          single_threaded_blas, uniform_record)
+from ..statespace import (LOAD_POSITIONS, Stages, loads_at_samples, model_for_problem,
+                          record_stages, single_threaded_blas, uniform_record)
 from .dp import DEFAULT_LAMBDA_GRID, axle_means, evaluate_lambda, lcurve_corner
 from .dp import _check_lambda as _dp_check_lambda
 from .dp import _lambda_grid as _dp_lambda_grid
@@ -1330,5 +1330,6 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
                                   "window solves (the solver does not report its iterations)")
     return Estimate(method="mhe", axle_weights=weights, solver=solver, solver_status="solved",
                     iterations=int(np.sum(its)) if known else len(its),
-                    time_s=time.perf_counter() - t_start, t=t, loads=res.loads,
+                    time_s=time.perf_counter() - t_start, t=t,
+                    loads=loads_at_samples(res.loads, stages.active), interval_loads=res.loads,
                     fitted_moments=res.fitted, info=info)
