@@ -14,7 +14,7 @@ from bwim.estimators import dp as D
 from bwim.metrics import load_error_percent
 from bwim.problem import problem_from_dict
 from bwim.record import Record
-from bwim.statespace import StateSpaceModel, model_for_problem
+from bwim.statespace import StateSpaceModel, loads_at_samples, model_for_problem, record_stages
 
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = BridgeParameters(span=20.0, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
@@ -307,6 +307,55 @@ def test_two_moving_forces_usc_beats_plain_dp_and_the_constant_baseline(capsys):
     assert np.all(u < 0.97 * b)         # and better than holding the static values
     u1, _, b1, _ = rows[0.01]
     assert np.all(u1 < 0.8 * b1)        # with 1 % noise by a clear margin
+
+
+def test_two_forces_at_5_percent_noise_no_lambda_gives_usc_a_clear_margin_though_the_record_allows_one():
+    """Why the benchmark's 5 % line holds only narrowly (scripts/two_forces_bound.py, 6 seeds).
+
+    Zero-order Tikhonov on the dynamic part is the Bayes estimate under a white prior: neither
+    DP+USC at any lambda nor the dense white-prior posterior with each sensor's true noise variance
+    gets below ~0.85 of the constant baseline, while a prior that knows the loads' spectrum gets
+    below 0.3 of it from the same record."""
+    problem, record = simulated("problems/two_moving_forces.toml", **{"measurement.noise_level": 0.05})
+    truth = record.axle_forces
+    base = constant_baseline(record, truth)
+    usc = [load_error_percent(D.identify_dp(problem, record, usc=True, regularization=lam, modes=10).loads, truth)
+           for lam in np.logspace(-3, 0, 10)]
+    assert min(np.mean(e / base) for e in usc) > 0.85
+
+    model = model_for_problem(problem, record.t[1] - record.t[0], modes=10)
+    st = record_stages(problem, record, model)
+    Phi = D.stacked_system(st)
+    cells = np.argwhere(st.active)
+    axle, t_mid = cells[:, 1], record.t[cells[:, 0]] + model.h / 2
+    B = (axle[:, None] == np.arange(2)[None, :]).astype(float)
+    noise_var = np.tile((record.measured_moments - record.moments).var(axis=0), record.t.size)
+
+    def posterior_error(C):
+        P = np.full(st.active.shape, np.nan)
+        P[st.active] = D.gaussian_prior_loads(Phi, record.measured_moments, noise_var, C, B)
+        return load_error_percent(loads_at_samples(P, st.active), truth)
+
+    white = [posterior_error(v * np.eye(len(cells))) for v in (3e5, 1e6, 3e6, 1e7)]
+    assert min(np.mean(e / base) for e in white) > 0.85
+    spectral = posterior_error(D.harmonic_prior_covariance(problem.forces, t_mid, axle) + 1e-6 * np.eye(len(cells)))
+    assert np.all(spectral < 0.3 * base)
+
+
+def test_gaussian_prior_loads_with_a_white_prior_is_the_usc_fixed_point():
+    # the Bayes form of USC: flat prior on the static part, N(0, s^2/rho I) on the rest, equal
+    # noise s^2; the same loads as the DP's USC fixed point (an independent formulation)
+    model, st, z = small_case((0.0, 3.0))
+    Phi = D.stacked_system(st)
+    rho = model.load_penalty(1e-2)
+    dp = D.TikhonovDP(st, rho, model.moment_scale)
+    loads, _, rep = D.updated_static_component(dp, z, tolerance=1e-13)
+    cells = np.argwhere(st.active)
+    B = (cells[:, 1][:, None] == np.arange(2)[None, :]).astype(float)
+    s2 = 7.0e6
+    p = D.gaussian_prior_loads(Phi, z, s2, s2 / rho * np.eye(len(cells)), B)
+    assert rep["converged"]
+    np.testing.assert_allclose(p, loads[st.active], rtol=1e-8, atol=1e-8 * np.abs(p).max())
 
 
 def test_reference_iso_a_usc_weights_hold_over_a_wide_lambda_band_and_gcv_beats_the_baseline():

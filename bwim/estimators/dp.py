@@ -564,6 +564,30 @@ def gaussian_prior_loads(Phi, moments, noise_variance, prior_covariance, static_
     return B @ c + p_d
 
 
+def harmonic_prior_covariance(forces, times, axle) -> np.ndarray:
+    """Covariance [N^2] of prescribed forces' harmonic parts, for :func:`gaussian_prior_loads`.
+
+    ``forces``: :class:`bwim.vehicle.MovingForce` (their ``harmonics``: amplitude A [N],
+    frequency f [Hz], phase phi [rad]); ``times`` [s] and ``axle`` (index into ``forces``) of
+    each unknown.  Each frequency gets a random phase shared by all forces (their phase
+    *differences* kept), so ``Cov(f_a(t), f_b(s)) = sum_f A_af A_bf / 2 cos(2 pi f (t - s) +
+    phi_af - phi_bf)``: the prior of someone who knows the loads' spectrum but not their timing.
+    An oracle, to bound what a record allows (``scripts/two_forces_bound.py``).
+    """
+    times = np.asarray(times, dtype=float)
+    axle = np.asarray(axle, dtype=int)
+    dt = times[:, None] - times[None, :]
+    C = np.zeros(dt.shape)
+    for a, fa in enumerate(forces):
+        for b, fb in enumerate(forces):
+            block = (axle[:, None] == a) & (axle[None, :] == b)
+            for amp_a, freq_a, ph_a in fa.harmonics:
+                for amp_b, freq_b, ph_b in fb.harmonics:
+                    if freq_a == freq_b:
+                        C += block * (0.5 * amp_a * amp_b * np.cos(2 * np.pi * freq_a * dt + ph_a - ph_b))
+    return C
+
+
 # ====================================================================== the estimator
 def _as_bool(name, value):
     if isinstance(value, bool):
