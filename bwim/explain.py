@@ -9,7 +9,7 @@ and of the Hessian of the Lagrangian.
   estimator itself solves); the sizes and the sparsity patterns are read from it (its oracle
   ``(x, p) -> (f, g)`` and its ``nlp_hess_l``), not re-derived.
 * ``dp`` / ``dp-usc`` (Method II, Eqs. 3.72-3.85): the regularised least-squares problem the
-  dynamic programme solves, over the stages :func:`bwim.estimators.dp.record_stages` builds for
+  dynamic programme solves, over the stages :func:`bwim.statespace.record_stages` builds for
   the record from the state-space model (:func:`bwim.statespace.model_for_problem`): the loads of
   the axles on the span at each sample and the bridge states, tied by the model's equations; shown
   in its sparse form (states as variables, a banded KKT system) and in its condensed form (states
@@ -305,20 +305,16 @@ def explain_static(problem, record, how="record", solver=None, influence_lines=N
 def explain_dp(problem, record, how="record", usc=True, regularization=None, modes=None,
                static_correction=None, load_position=None, **_) -> Explanation:
     """The regularised least-squares problem DP (and DP+USC) solves for ``record``."""
-    from .estimators import dp
+    from .estimators import method_two
 
-    ident = problem.identification
-    extra = dict(getattr(ident, "extra", {}) or {})
-    modes = ident.modes if modes is None else modes
-    if static_correction is None:
-        static_correction = bool(extra.get("static_correction", True))
-    if load_position is None:
-        load_position = extra.get("load_position", "start")
-    lam = ident.regularization if regularization is None else regularization
-    t = np.asarray(record.t, dtype=float)
-    h = float(np.median(np.diff(t)))
-    model = dp.model_for_problem(problem, h, modes=modes, static_correction=static_correction)
-    stages = dp.record_stages(problem, record, model, load_position)
+    settings = method_two.method_two_settings(problem, regularization=regularization, modes=modes,
+                                              static_correction=static_correction,
+                                              load_position=load_position)
+    extra = method_two.identification_extra(problem)
+    rm = method_two.record_model(problem, record, settings)   # the estimator's own model and stages
+    stages, h = rm.stages, rm.h
+    lam, modes = settings.regularization, settings.modes
+    static_correction, load_position = settings.static_correction, settings.load_position
     N, k, ns, a = stages.n_stages, stages.n_outputs, stages.n_states, stages.n_axles
     act = stages.active
     n_loads = int(act.sum())
@@ -377,8 +373,8 @@ def explain_dp(problem, record, how="record", usc=True, regularization=None, mod
         nnz_phi += nd + k * idx.size * (N - 1 - l)
     usc_txt = ("Pref_j = the static component P_s (each axle's time average, Figure 3.7): only the "
                "dynamic part is regularised" if usc else "Pref_j = 0 (zeroth-order Tikhonov, Eq. 3.73)")
-    lam_txt = (f"lambda by {lam} over a grid of {len(extra.get('lambda_grid', dp.DEFAULT_LAMBDA_GRID))} "
-               f"values" if isinstance(lam, str) else f"lambda = {lam:g}")
+    lam_txt = (f"lambda by {lam} over a grid of {len(settings.lambda_grid)} values"
+               if isinstance(lam, str) else f"lambda = {lam:g}")
     model_txt = "all FE DOFs" if int(modes) == 0 else f"the first {int(modes)} modes"
     ex = Explanation(
         method="dp-usc" if usc else "dp",

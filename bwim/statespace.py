@@ -29,7 +29,7 @@ sample, the bridge at rest unless told otherwise).  ``P_j`` is the load *held ov
 [t_j, t_{j+1})*, applied at the axle positions given for stage ``j``; it drives ``X_{j+1}``
 (Eq. 3.67 writes the same matrix as ``G_{j+1}``) and enters the moment at ``t_j`` through the
 feedthrough below, so ``P_j`` is the load *of sample j*.  Which positions stand for the interval
-is the caller's choice: :func:`bwim.estimators.dp.record_stages` takes the axle positions at the
+is the caller's choice: :func:`record_stages` takes the axle positions at the
 interval's centre ``t_j + h/2`` by default (second-order in h; the positions at ``t_j``, as the
 chapter writes ``H(x_i(t_j))``, leave the load ``v h / 2`` behind, which measured 1.1 % moment error
 against the forward model at 200 Hz and 40 m/s instead of 0.23 %).  Being the mean load over

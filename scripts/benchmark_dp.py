@@ -31,7 +31,7 @@ import bwim.api as api
 from bwim.estimators import dp as D
 from bwim.metrics import load_error_percent
 from bwim.problem import problem_from_dict
-from bwim.statespace import model_for_problem
+from bwim.statespace import model_for_problem, record_stages
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -75,7 +75,7 @@ def main(argv=None):
           f"{'USC load err [%]':>18} {'USC weight err [%]':>19}")
     for modes, coords in ((0, "nodal"), (0, "modal"), (args.modes, "modal")):
         model = model_for_problem(problem, 1.0 / args.rate, modes=modes, coordinates=coords)
-        st = D.record_stages(problem, record, model)
+        st = record_stages(problem, record, model)
         rho = model.load_penalty(args.lam)
 
         def run_dp():

@@ -25,7 +25,7 @@ import bwim.api as api
 from bwim.estimators import dp as D
 from bwim.metrics import load_error_percent
 from bwim.problem import problem_from_dict
-from bwim.statespace import model_for_problem
+from bwim.statespace import model_for_problem, record_stages
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -63,7 +63,7 @@ def main(argv=None):
     record = api.simulate(problem)
     z = record.measured_moments
     model = model_for_problem(problem, float(np.median(np.diff(record.t))), modes=args.modes)
-    st = D.record_stages(problem, record, model)
+    st = record_stages(problem, record, model)
     grid = np.logspace(args.grid[0], args.grid[1], int(args.grid[2]))
     rows = []
     plain_pts, usc_pts = [], []

@@ -157,7 +157,7 @@ def test_loads_from_the_same_discrete_model_come_back_within_one_percent():
     h = 0.005
     t = np.arange(int(2.2 / h)) * h   # the rear axle leaves at 1.71 s: a free-vibration tail
     model = model_for_problem(prob, h)
-    st = D.record_stages(prob, Record(t=t, measured_moments=np.zeros((t.size, 3)),
+    st = record_stages(prob, Record(t=t, measured_moments=np.zeros((t.size, 3)),
                                       sensor_positions=np.array(prob.sensor_positions)), model)
     truth = np.column_stack([80e3 * (1 + 0.08 * np.sin(2 * np.pi * 2.5 * t) + 0.04 * np.sin(2 * np.pi * 11 * t)),
                              120e3 * (1 - 0.06 * np.sin(2 * np.pi * 3.1 * t + 1.0))])
@@ -211,7 +211,7 @@ def test_gcv_lambda_is_close_to_the_best_lambda_of_the_grid():
     h = 0.01
     t = np.arange(160) * h
     model = model_for_problem(prob, h)
-    st = D.record_stages(prob, Record(t=t, measured_moments=np.zeros((t.size, 3)),
+    st = record_stages(prob, Record(t=t, measured_moments=np.zeros((t.size, 3)),
                                       sensor_positions=np.array(SENSORS)), model)
     truth = 1e5 * np.column_stack([1 + 0.1 * np.sin(2 * np.pi * 2 * t), 1.4 - 0.1 * np.sin(2 * np.pi * 2 * t)])
     z, _ = st.simulate(truth)

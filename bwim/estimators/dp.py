@@ -53,11 +53,10 @@ import scipy.linalg
 from scipy.interpolate import CubicSpline
 
 from ..estimate import Estimate, SolveError
-from ..statespace import (LOAD_POSITIONS, Stages, StateSpaceModel, axle_positions, loads_at_samples,
-                          model_for_problem, record_stages, single_threaded, uniform_record)
+from ..statespace import Stages, StateSpaceModel, loads_at_samples, single_threaded
+from .method_two import (DEFAULT_LAMBDA_GRID, MethodTwoSettings, identification_extra,
+                         method_two_settings, record_model)
 
-DEFAULT_LAMBDA_GRID = np.logspace(-6, 2, 25)
-"""Default lambda grid for "gcv" and "lcurve" (dimensionless lambda, 3 points a decade)."""
 
 
 # ====================================================================== the recursion
@@ -589,39 +588,28 @@ def harmonic_prior_covariance(forces, times, axle) -> np.ndarray:
 
 
 # ====================================================================== the estimator
-def _as_bool(name, value):
-    if isinstance(value, bool):
-        return value
-    raise ValueError(f"{name} must be true or false, got {value!r}")
-
-
-def _lambda_grid(value):
-    grid = np.asarray(value, dtype=float)
-    if grid.ndim != 1 or grid.size < 5 or not np.all(np.isfinite(grid)) or np.any(grid <= 0):
-        raise ValueError(f"identification.lambda_grid must be at least 5 positive numbers, got {value!r}")
-    return np.sort(grid)
-
-
-def _check_lambda(value):
-    if isinstance(value, str):
-        v = value.strip().lower()
-        if v in ("gcv", "lcurve"):
-            return v
-        try:
-            value = float(v)
-        except ValueError:
-            raise ValueError(f"regularization (lambda) must be a positive number, 'gcv' or 'lcurve', "
-                             f"got {value!r}") from None
-    if isinstance(value, bool):
-        raise ValueError(f"regularization (lambda) must be a positive number, 'gcv' or 'lcurve', got {value!r}")
-    try:
-        lam = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"regularization (lambda) must be a positive number, 'gcv' or 'lcurve', "
-                         f"got {value!r}") from None
-    if not (math.isfinite(lam) and lam > 0):
-        raise ValueError(f"regularization (lambda) must be a positive number, got {value!r}")
-    return lam
+def select_lambda(model: StateSpaceModel, stages: Stages, moments, settings: MethodTwoSettings,
+                  usc_fixed_point: bool) -> tuple[float, dict]:
+    """The lambda of ``settings.regularization``: as given, or chosen over ``settings.lambda_grid``
+    by GCV (its minimum) or the L-curve (its corner), each lambda by :func:`evaluate_lambda` on the
+    whole record (USC's fixed point when ``usc_fixed_point``).  Returns lambda and the ``info``
+    entries that report the choice (grid, GCV values, norms, traces, time)."""
+    t0 = time.perf_counter()
+    rule = settings.regularization
+    if not isinstance(rule, str):
+        return float(rule), {"lambda_selection": "given", "lambda_selection_time_s": 0.0}
+    grid = settings.lambda_grid
+    points = [evaluate_lambda(model, stages, moments, lam, usc_fixed_point=usc_fixed_point) for lam in grid]
+    if rule == "gcv":
+        lam = points[int(np.argmin([p.gcv for p in points]))].lam
+    else:
+        lam, _ = lcurve_corner(grid, [p.residual_norm for p in points], [p.solution_norm for p in points])
+    return float(lam), {"lambda_selection": rule, "lambda_grid": grid.tolist(),
+                        "gcv": [p.gcv for p in points],
+                        "residual_norms_Nm": [p.residual_norm for p in points],
+                        "solution_norms_N": [p.solution_norm for p in points],
+                        "influence_traces": [p.trace for p in points],
+                        "lambda_selection_time_s": time.perf_counter() - t0}
 
 
 @single_threaded
@@ -688,16 +676,10 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
     if ignored:
         raise ValueError(f"identify (method dp/dp-usc): option(s) {', '.join(sorted(ignored))} do not "
                          f"apply to Method II")
-    ident = problem.identification
-    extra = dict(getattr(ident, "extra", {}) or {})
-    if regularization is None:
-        regularization = ident.regularization
-    lam_setting = _check_lambda(regularization)
-    if modes is None:
-        modes = ident.modes
-    if lambda_grid is None:
-        lambda_grid = extra.get("lambda_grid", DEFAULT_LAMBDA_GRID)
-    grid = _lambda_grid(lambda_grid)
+    settings = method_two_settings(problem, regularization=regularization, modes=modes,
+                                   lambda_grid=lambda_grid, static_correction=static_correction,
+                                   load_position=load_position, coordinates=coordinates)
+    extra = identification_extra(problem)
     tol = float(usc_tolerance if usc_tolerance is not None else extra.get("usc_tolerance", 1e-8))
     if not (math.isfinite(tol) and tol > 0):
         raise ValueError(f"identification.usc_tolerance must be a positive number, got {tol!r}")
@@ -705,53 +687,15 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
     if isinstance(max_it, bool) or int(max_it) != max_it or max_it < 1:
         raise ValueError(f"identification.usc_max_iterations must be a positive integer, got {max_it!r}")
     max_it = int(max_it)
-    if static_correction is None:
-        static_correction = _as_bool("identification.static_correction", extra.get("static_correction", True))
-    if load_position is None:
-        load_position = extra.get("load_position", "midpoint")
-    if coordinates is None:
-        coordinates = extra.get("coordinates", "modal")
-    if coordinates not in ("modal", "nodal"):
-        raise ValueError(f"identification.coordinates must be 'modal' or 'nodal', got {coordinates!r}")
-    if load_position not in LOAD_POSITIONS:
-        raise ValueError(f"identification.load_position must be one of {LOAD_POSITIONS}, got {load_position!r}")
-
     acceleration = usc_acceleration if usc_acceleration is not None else extra.get("usc_acceleration", "anderson")
     if acceleration not in ("anderson", "none"):
         raise ValueError(f"identification.usc_acceleration must be 'anderson' or 'none', got {acceleration!r}")
 
-    t, z, h = uniform_record(problem, record)
-
-    t_build = time.perf_counter()
-    model = model_for_problem(problem, h, modes=modes, static_correction=static_correction,
-                              coordinates=coordinates)
-    stages = record_stages(problem, record, model, load_position)
-    if not stages.active.any(axis=0).all():
-        missing = np.flatnonzero(~stages.active.any(axis=0)) + 1
-        raise ValueError(f"record: axle(s) {missing.tolist()} are never on the span between "
-                         f"t = {t[0]} and {t[-1]} s")
-    build_time = time.perf_counter() - t_build
-
-    info = {"modes": int(modes), "coordinates": model.coordinates, "n_states": model.n_states,
-            "moment_scale_m": model.moment_scale,
-            "load_position": load_position, "static_correction": bool(static_correction and modes > 0),
-            "model_build_time_s": build_time}
-    t_sel = time.perf_counter()
-    if isinstance(lam_setting, str):
-        points = [evaluate_lambda(model, stages, z, lam, usc_fixed_point=usc) for lam in grid]
-        if lam_setting == "gcv":
-            lam = points[int(np.argmin([p.gcv for p in points]))].lam
-        else:
-            lam, _ = lcurve_corner(grid, [p.residual_norm for p in points], [p.solution_norm for p in points])
-        info.update({"lambda_selection": lam_setting, "lambda_grid": grid.tolist(),
-                     "gcv": [p.gcv for p in points],
-                     "residual_norms_Nm": [p.residual_norm for p in points],
-                     "solution_norms_N": [p.solution_norm for p in points],
-                     "influence_traces": [p.trace for p in points]})
-    else:
-        lam = lam_setting
-        info["lambda_selection"] = "given"
-    info["lambda_selection_time_s"] = time.perf_counter() - t_sel
+    rm = record_model(problem, record, settings)
+    model, stages, t, z = rm.model, rm.stages, rm.t, rm.z
+    info = rm.info(settings)
+    lam, selection = select_lambda(model, stages, z, settings, usc_fixed_point=usc)
+    info.update(selection)
 
     t_solve = time.perf_counter()
     rho = model.load_penalty(lam)

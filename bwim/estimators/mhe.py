@@ -105,11 +105,9 @@ import numpy as np
 import scipy.linalg
 
 from ..estimate import Estimate, SolveError
-from ..statespace import (LOAD_POSITIONS, Stages, loads_at_samples, model_for_problem,
-                          record_stages, single_threaded_blas, uniform_record)
-from .dp import DEFAULT_LAMBDA_GRID, axle_means, evaluate_lambda, lcurve_corner
-from .dp import _check_lambda as _dp_check_lambda
-from .dp import _lambda_grid as _dp_lambda_grid
+from ..statespace import Stages, loads_at_samples, single_threaded_blas, uniform_record
+from .dp import axle_means, select_lambda
+from .method_two import check_bool, identification_extra, method_two_settings, record_model
 
 SUPPORTED_SOLVERS = ("hpipm", "osqp", "qpoases", "ipopt")
 """Solvers whose window solutions agree with a dense least-squares solve to 1e-6 (tested)."""
@@ -1188,13 +1186,11 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
     if ignored:
         raise ValueError(f"identify (method mhe): option(s) {', '.join(sorted(ignored))} do not apply "
                          f"to the moving-horizon estimator")
+    settings = method_two_settings(problem, regularization=regularization, modes=modes,
+                                   lambda_grid=lambda_grid, static_correction=static_correction,
+                                   load_position=load_position, coordinates=coordinates)
     ident = problem.identification
-    extra = dict(getattr(ident, "extra", {}) or {})
-    if regularization is None:
-        regularization = ident.regularization
-    lam_setting = _dp_check_lambda(regularization)
-    if modes is None:
-        modes = ident.modes
+    extra = identification_extra(problem)
     if solver is None:
         solver = getattr(ident, "mhe_solver", None) or extra.get("mhe_solver") or DEFAULT_SOLVER
     solver = _check_solver(solver)
@@ -1206,13 +1202,10 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
     if mhe_regularization not in REGULARIZATIONS:
         raise ValueError(f"identification.mhe_regularization must be one of {REGULARIZATIONS}, "
                          f"got {mhe_regularization!r}")
-    if arrival_cost is None:
-        arrival_cost = extra.get("arrival_cost", True)
-    if nonnegative is None:
-        nonnegative = extra.get("nonnegative", False)
-    for name, value in (("arrival_cost", arrival_cost), ("nonnegative", nonnegative)):
-        if not isinstance(value, (bool, np.bool_)):
-            raise ValueError(f"identification.{name} must be true or false, got {value!r}")
+    arrival_cost = check_bool("arrival_cost", extra.get("arrival_cost", True) if arrival_cost is None
+                              else arrival_cost)
+    nonnegative = check_bool("nonnegative", extra.get("nonnegative", False) if nonnegative is None
+                             else nonnegative)
     if load_cap is None:
         load_cap = extra.get("load_cap")
     if load_cap is not None:
@@ -1228,21 +1221,6 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         raise ValueError(f"identification.rate_penalty must be a non-negative number, got {rate_penalty!r}")
     if solver_options is not None and not isinstance(solver_options, dict):
         raise ValueError(f"identification.solver_options must be a table, got {solver_options!r}")
-    if lambda_grid is None:
-        lambda_grid = extra.get("lambda_grid", DEFAULT_LAMBDA_GRID)
-    grid = _dp_lambda_grid(lambda_grid)
-    if static_correction is None:
-        static_correction = extra.get("static_correction", True)
-    if not isinstance(static_correction, (bool, np.bool_)):
-        raise ValueError(f"identification.static_correction must be true or false, got {static_correction!r}")
-    if load_position is None:
-        load_position = extra.get("load_position", "midpoint")
-    if load_position not in LOAD_POSITIONS:
-        raise ValueError(f"identification.load_position must be one of {LOAD_POSITIONS}, got {load_position!r}")
-    if coordinates is None:
-        coordinates = extra.get("coordinates", "modal")
-    if coordinates not in ("modal", "nodal"):
-        raise ValueError(f"identification.coordinates must be 'modal' or 'nodal', got {coordinates!r}")
 
     t, z, h = uniform_record(problem, record)
     N = t.size
@@ -1255,33 +1233,14 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         step = extra.get("mhe_step", max(1, W // DEFAULT_STEP_FRACTION))
     s = _check_step(_samples("mhe_step", step, h, 1), W)
 
-    t_build = time.perf_counter()
-    model = model_for_problem(problem, h, modes=modes, static_correction=bool(static_correction),
-                              coordinates=coordinates)
-    stages = record_stages(problem, record, model, load_position)
-    if not stages.active.any(axis=0).all():
-        missing = np.flatnonzero(~stages.active.any(axis=0)) + 1
-        raise ValueError(f"record: axle(s) {missing.tolist()} are never on the span between "
-                         f"t = {t[0]} and {t[-1]} s")
-    model_time = time.perf_counter() - t_build
-
-    info = {"modes": int(modes), "coordinates": model.coordinates, "n_states": model.n_states,
-            "moment_scale_m": model.moment_scale, "load_position": load_position,
-            "model_build_time_s": model_time}
-    t_sel = time.perf_counter()
+    rm = record_model(problem, record, settings)
+    model, stages = rm.model, rm.stages
+    info = rm.info(settings)
     usc = mhe_regularization == "usc"
-    if isinstance(lam_setting, str):
-        points = [evaluate_lambda(model, stages, z, lam, usc_fixed_point=usc) for lam in grid]
-        if lam_setting == "gcv":
-            lam = points[int(np.argmin([p.gcv for p in points]))].lam
-        else:
-            lam, _ = lcurve_corner(grid, [p.residual_norm for p in points], [p.solution_norm for p in points])
-        info.update({"lambda_selection": f"{lam_setting} (DP's, on the whole record)",
-                     "lambda_grid": grid.tolist(), "gcv": [p.gcv for p in points]})
-    else:
-        lam = lam_setting
-        info["lambda_selection"] = "given"
-    info["lambda_selection_time_s"] = time.perf_counter() - t_sel
+    lam, selection = select_lambda(model, stages, z, settings, usc_fixed_point=usc)
+    if isinstance(settings.regularization, str):
+        selection["lambda_selection"] += " (DP's, on the whole record)"
+    info.update(selection)
     rho = model.load_penalty(lam)
 
     est = MovingHorizonEstimator(stages, rho, model.moment_scale, W, step=s,
