@@ -17,7 +17,7 @@ Signs and units: :mod:`bwim.conventions`.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import functools
 from functools import cached_property
 import math

@@ -82,7 +82,6 @@ from dataclasses import dataclass, field, replace
 import json
 import math
 from pathlib import Path
-import tomllib
 
 import numpy as np
 import scipy.linalg
@@ -817,16 +816,9 @@ def load_runs(path, problem) -> tuple[tuple[CalibrationRun, ...], dict]:
     Every error names the file, the run and the key.
     """
     from .io import read_measurements
-    from .problem import load_vehicle
+    from .problem import load_vehicle, read_toml
 
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"runs file {str(path)!r} does not exist")
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"runs file {path}: not valid TOML: {exc}") from None
+    data, path = read_toml(path, "runs file")
     label = f"runs file {path}"
     data = dict(data)
     settings = data.pop("calibration", {})

@@ -46,7 +46,7 @@ import time
 import casadi as ca
 import numpy as np
 
-from .bridge import Beam, BridgeParameters, beam_for
+from .bridge import Beam, beam_for
 from .problem import Problem
 from .road import RoadProfile, iso8608_road, read_road_csv, smooth_road
 

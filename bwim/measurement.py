@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bridge import Beam, beam_for
+from .bridge import beam_for
 from .problem import Problem
 from .record import Record
 

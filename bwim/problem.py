@@ -428,11 +428,11 @@ def vehicle_from_dict(table: dict, name: str):
 
 def load_vehicle(path) -> object:
     """A vehicle description file (TOML, see :func:`vehicle_from_dict`)."""
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"vehicle file {str(path)!r} does not exist")
-    with path.open("rb") as fh:
-        return vehicle_from_dict(tomllib.load(fh), path.stem)
+    try:
+        data, path = read_toml(path, "vehicle file")
+    except FileNotFoundError as exc:  # inside a problem file: a bad value, like any other key
+        raise ValueError(str(exc)) from None
+    return vehicle_from_dict(data, path.stem)
 
 
 def _vehicles(entries, source: Path | None) -> tuple[Passage, ...]:
@@ -496,16 +496,22 @@ def _moving_forces(entries, source: Path | None) -> tuple[MovingForce, ...]:
     return tuple(out)
 
 
-def load_problem(path) -> Problem:
-    """Read and validate a problem file; errors name the file and the key."""
+def read_toml(path, kind: str) -> tuple[dict, Path]:
+    """The tables of a TOML file of the given kind ("problem file", "study file", ...) and its
+    path; FileNotFoundError or a ValueError naming the file when it is missing or not TOML."""
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"problem file {str(path)!r} does not exist")
+        raise FileNotFoundError(f"{kind} {str(path)!r} does not exist")
     try:
         with path.open("rb") as fh:
-            data = tomllib.load(fh)
+            return tomllib.load(fh), path
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        raise ValueError(f"{kind} {path}: not valid TOML: {exc}") from None
+
+
+def load_problem(path) -> Problem:
+    """Read and validate a problem file; errors name the file and the key."""
+    data, path = read_toml(path, "problem file")
     try:
         return problem_from_dict(data, source=path.resolve())
     except ValueError as exc:

@@ -67,7 +67,6 @@ from pathlib import Path
 import sys
 import threading
 import time
-import tomllib
 
 import numpy as np
 
@@ -310,11 +309,9 @@ def study_from_dict(data: dict, source: Path) -> Study:
     if data:
         raise ValueError(f"study: unknown section(s) {', '.join(sorted(data))}")
 
-    try:
-        with problem_path.open("rb") as fh:
-            base = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"study.problem {problem_path}: not valid TOML: {exc}") from None
+    from .problem import read_toml
+
+    base, _ = read_toml(problem_path, "study.problem")
 
     grid = list(itertools.product(*[v for _, v in grid_leaves])) or [()]
     scenarios, n_axles, n_groups = [], 0, 0
@@ -349,14 +346,9 @@ def study_from_dict(data: dict, source: Path) -> Study:
 
 def load_study(path) -> Study:
     """Read and validate a study file; errors name the file and the key."""
-    path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"study file {str(path)!r} does not exist")
-    try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    from .problem import read_toml
+
+    data, path = read_toml(path, "study file")
     try:
         return study_from_dict(data, path.resolve())
     except ValueError as exc:

@@ -108,6 +108,7 @@ from ..estimate import Estimate, SolveError
 from ..statespace import Stages, loads_at_samples, single_threaded_blas, uniform_record
 from .dp import axle_means, select_lambda
 from .method_two import check_bool, identification_extra, method_two_settings, record_model
+from .options import freeze_options, merge_options
 
 SUPPORTED_SOLVERS = ("hpipm", "osqp", "qpoases", "ipopt")
 """Solvers whose window solutions agree with a dense least-squares solve to 1e-6 (tested)."""
@@ -173,7 +174,7 @@ def tuned_solver_options(solver: str, overrides: dict | None = None) -> dict:
     res_m_max = 1e-12 agrees to 1e-9 (a solution within inf / 10 of it raises SolveError).
     qpoases: dense, silent.  ipopt: tol 1e-12, constant Hessian and Jacobians, MUMPS, no bound
     relaxation (its default 1e-8 let bounded loads reach -2e-3 N).  ``overrides`` are merged in
-    (nested dicts of plugin options one level deep).
+    (nested dicts of plugin options merged, :func:`bwim.estimators.options.merge_options`).
     """
     base = {"error_on_fail": False, "print_time": False}
     if solver == "osqp":
@@ -192,20 +193,7 @@ def tuned_solver_options(solver: str, overrides: dict | None = None) -> dict:
                 "ipopt": {"print_level": 0, "sb": "yes", "tol": 1e-12, "hessian_constant": "yes",
                           "jac_c_constant": "yes", "jac_d_constant": "yes", "linear_solver": "mumps",
                           "bound_relax_factor": 0.0, "max_iter": 500}}
-    for key, value in (overrides or {}).items():
-        if isinstance(value, dict) and isinstance(base.get(key), dict):
-            base[key] = {**base[key], **value}
-        else:
-            base[key] = value
-    return base
-
-
-def _freeze(value):
-    if isinstance(value, dict):
-        return tuple(sorted((k, _freeze(v)) for k, v in value.items()))
-    if isinstance(value, (list, tuple)):
-        return tuple(_freeze(v) for v in value)
-    return value
+    return merge_options(base, overrides)
 
 
 @contextmanager
@@ -894,7 +882,7 @@ class MovingHorizonEstimator:
             n_states=stages.n_states, n_axles=stages.n_axles, n_sensors=stages.n_outputs,
             window=self.window, f_pattern=(tuple(rows.tolist()), tuple(cols.tolist())),
             static=self.static, rate=rp > 0, formulation=self.formulation, solver=self.solver,
-            options=_freeze(self.options))
+            options=freeze_options(self.options))
         self._f_values = F[rows, cols]
 
     def window_starts(self) -> np.ndarray:

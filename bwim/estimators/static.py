@@ -37,6 +37,7 @@ import numpy as np
 
 from ..estimate import Estimate, SolveError
 from ..validation import check_finite_array
+from .options import freeze_options, merge_options
 
 SOLVERS = ("ipopt", "sqpmethod")
 
@@ -173,20 +174,6 @@ def prepare(problem, record, influence_lines=None, weights=None, bounds=None) ->
 _SOLVER_CACHE: dict = {}
 
 
-def _freeze(value):
-    """A hashable copy of an options value (dicts and lists nested)."""
-    if isinstance(value, dict):
-        return tuple(sorted((k, _freeze(v)) for k, v in value.items()))
-    if isinstance(value, (list, tuple)):
-        return tuple(_freeze(v) for v in value)
-    return value
-
-
-def _merge(base: dict, extra: dict) -> dict:
-    out = dict(base)
-    for key, value in extra.items():
-        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
-    return out
 
 
 def solver_options(solver: str, qpsol: str = "qrqp", options: dict | None = None) -> dict:
@@ -195,7 +182,7 @@ def solver_options(solver: str, qpsol: str = "qrqp", options: dict | None = None
         base = dict(_IPOPT_OPTIONS)
     else:
         base = dict(_SQP_OPTIONS, qpsol=qpsol, qpsol_options=_QPSOL_OPTIONS.get(qpsol, {}))
-    return _merge(base, options or {})
+    return merge_options(base, options)
 
 
 def build_solver(n_samples: int, n_sensors: int, n_axles: int, solver: str = "ipopt",
@@ -216,7 +203,7 @@ def build_solver(n_samples: int, n_sensors: int, n_axles: int, solver: str = "ip
         raise ValueError(f"qpsol {qpsol!r} is not available in this casadi build")
     opts = solver_options(solver, qpsol, options)
     key = (int(n_samples), int(n_sensors), int(n_axles), solver, qpsol if solver == "sqpmethod" else None,
-           _freeze(opts))
+           freeze_options(opts))
     hit = _SOLVER_CACHE.get(key)
     if hit is not None:
         return hit, 0.0, True
