@@ -87,7 +87,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from .statespace import single_threaded
+from .threads import single_threaded
 from .influence import InfluenceLines
 from .validation import check_finite, check_finite_array, check_positive
 

@@ -53,7 +53,8 @@ import scipy.linalg
 from scipy.interpolate import CubicSpline
 
 from ..estimate import Estimate, SolveError
-from ..statespace import Stages, StateSpaceModel, loads_at_samples, single_threaded
+from ..statespace import Stages, StateSpaceModel, loads_at_samples
+from ..threads import single_threaded
 from .method_two import (DEFAULT_LAMBDA_GRID, MethodTwoSettings, identification_extra,
                          method_two_settings, record_model)
 

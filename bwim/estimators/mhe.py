@@ -105,7 +105,8 @@ import numpy as np
 import scipy.linalg
 
 from ..estimate import Estimate, SolveError
-from ..statespace import Stages, loads_at_samples, single_threaded_blas, uniform_record
+from ..statespace import Stages, loads_at_samples, uniform_record
+from ..threads import single_threaded_blas
 from .dp import axle_means, select_lambda
 from .method_two import check_bool, identification_extra, method_two_settings, record_model
 from .options import freeze_options, merge_options
