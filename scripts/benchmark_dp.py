@@ -31,7 +31,7 @@ import bwim.api as api
 from bwim.estimators import dp as D
 from bwim.metrics import load_error_percent
 from bwim.problem import problem_from_dict
-from bwim.statespace import model_for_problem, record_stages
+from bwim.statespace import loads_at_samples, model_for_problem, record_stages
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -97,7 +97,7 @@ def main(argv=None):
             t_solve, dense = median_time(lambda: D.solve_dense(Phi, z, rho, model.moment_scale),
                                          max(1, min(args.repeat, 2)))
             agree = np.linalg.norm(loads_dp[st.active] - dense) / np.linalg.norm(dense)
-        err = load_error_percent(loads_usc, record.axle_forces)
+        err = load_error_percent(loads_at_samples(loads_usc, st.active), record.axle_forces)  # at t_j, as identify_dp reports
         w = D.axle_means(loads_usc, st.active)
         werr = 100 * (w / record.static_axle_loads - 1)
         name = {(0, "nodal"): "FE nodal", (0, "modal"): "FE all modes"}.get((modes, coords), f"{modes} modes")
