@@ -14,9 +14,9 @@ and of the Hessian of the Lagrangian.
   the axles on the span at each sample and the bridge states, tied by the model's equations; shown
   in its sparse form (states as variables, a banded KKT system) and in its condensed form (states
   eliminated: the dense stacked system ``Z = Phi P``).  DP solves it without forming either.
-* ``mhe``: what ``bwim.estimators.mhe`` exposes: a ``describe_problem(problem, record, **options)``
-  returning this module's :class:`Explanation`-like dict, or else the CasADi solver(s) found in the
-  estimate's ``info``; a clear error when the module is absent.
+* ``mhe``: the window QP the estimator builds once and solves window after window (its own
+  :class:`bwim.estimators.mhe.WindowQP`, from the estimate's ``info["window_qp"]``): blocks of
+  variables and parameters, and the sparsity of its Hessian and constraint matrix.
 
 The record is the measurements file if given, else the problem simulated (vehicle or forces), else
 the problem's time grid over the crossing (geometry-only problems: sizes need no data).
@@ -24,7 +24,6 @@ the problem's time grid over the crossing (geometry-only problems: sizes need no
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import importlib.util
 from pathlib import Path
 import sys
 
@@ -426,44 +425,15 @@ def explain_dp(problem, record, how="record", usc=True, regularization=None, mod
 
 # ====================================================================== MHE
 def explain_mhe(problem, record, how="record", **options) -> Explanation:
-    """Whatever ``bwim.estimators.mhe`` exposes (see the module docstring)."""
-    if importlib.util.find_spec("bwim.estimators.mhe") is None:
-        raise ValueError("explain: method mhe: bwim.estimators.mhe is not available in this installation")
-    from .estimators import mhe
-
-    describe = getattr(mhe, "describe_problem", None)
-    if describe is not None:
-        got = describe(problem, record, **options)
-        if isinstance(got, Explanation):
-            return got
-        got = dict(got)
-        pats = [p if isinstance(p, Pattern) else Pattern.from_casadi(name, p)
-                for name, p in (got.pop("patterns", {}) or {}).items()]
-        return Explanation(method="mhe", title=got.pop("title", "bwim explain: moving-horizon estimation"),
-                           record=_record_text(record, how, problem), patterns=pats,
-                           **{k: v for k, v in got.items() if k in ("variables", "parameters", "objective",
-                                                                     "constraints", "solver", "options", "notes")})
+    """The window QP the moving-horizon estimator builds and solves for ``record``: its blocks of
+    variables and parameters, and the sparsity of its Hessian and constraint matrix, read from the
+    estimator's own problem (``Estimate.info["window_qp"]``, :class:`bwim.estimators.mhe.WindowQP`)."""
     from . import api
-    import casadi as ca
 
-    cache = getattr(mhe, "_QP_CACHE", None)
-    saved = None
-    if isinstance(cache, dict):             # see which window problem(s) the estimator builds
-        saved = dict(cache)
-        cache.clear()
-    try:
-        est = api.identify(problem, record, method="mhe", **options)
-        built = list(cache.values()) if saved is not None else []
-    finally:
-        if saved is not None:
-            cache.update(saved)
+    est = api.identify(problem, record, method="mhe", **options)
     info = est.info or {}
-    objs = [v for v in info.values() if hasattr(v, "layout_x") and isinstance(getattr(v, "solver", None), ca.Function)]
-    objs += [q for q in built if q not in objs]
-    fns = [(k, v) for k, v in info.items() if isinstance(v, ca.Function)]
-    if not objs and not fns:
-        raise ValueError("explain: bwim.estimators.mhe exposes neither describe_problem() nor its CasADi "
-                         "solver in Estimate.info")
+    # the window problem the estimator built and solved (info["window_qp"], a WindowQP)
+    qp = info["window_qp"]
     ex = Explanation(method="mhe",
                      title=f"bwim explain: moving-horizon estimation, the problem of one window "
                            f"({info.get('window', '?')} samples, {info.get('formulation', '')} form), "
@@ -473,44 +443,36 @@ def explain_mhe(problem, record, how="record", **options) -> Explanation:
                      options={k: v for k, v in info.items()
                               if k in ("lambda", "lambda_selection", "window", "step", "solver", "formulation",
                                        "arrival_cost", "load_bounds_N", "rate_penalty", "mhe_regularization")})
-    for qp in objs:
-        meaning = {"P": "loads of the window's samples x axles (scaled)",
-                   "c": "static component of each axle (USC carried into the horizon)",
-                   "e": "deviation of the window's first state from the arrival-cost prior",
-                   "stages": "per sample: state, static component, previous load, loads",
-                   "terminal": "state after the window's last sample",
-                   "residuals": "moment residuals r = Z - Q X - D P as variables (diagonal Hessian)"}
-        for name, blk in sorted(qp.layout_x.items(), key=lambda kv: kv[1][0]):
-            lo, hi = blk[0], blk[1]
-            if hi > lo:
-                ex.variables.append({"name": name, "size": hi - lo, "meaning": meaning.get(name, "block")})
-        layout = getattr(qp, "layout", None)
-        for name, blk in sorted(getattr(layout, "blocks", {}).items(), key=lambda kv: kv[1][0]):
-            shape = blk[2] if len(blk) > 2 else (blk[1] - blk[0], 1)
-            ex.parameters.append({"name": name, "size": blk[1] - blk[0],
-                                  "meaning": f"window data, {shape[0]} x {shape[1]} (a parameter, not an unknown)"})
-        pats, sizes = describe_casadi_solver(qp.solver) if not qp.solver.is_a("Conic") else (
-            [Pattern.from_casadi("constraint matrix A", qp.a_sparsity), Pattern.from_casadi("Hessian H", qp.h_sparsity)],
-            {"x": qp.n_x, "g": qp.n_g})
-        ex.constraints.append({"name": "g", "size": sizes["g"],
-                               "meaning": "window equalities (model steps, arrival) and bounds rows"})
-        W, k, a, n = (getattr(qp, q, 0) for q in ("W", "k", "a", "n"))
-        ex.objective += [
-            {"name": "misfit", "size": W * k, "meaning": f"||Z - Q X - D P||^2 over the window's {W} samples x {k} "
-                                                          f"sensors (Eq. 3.76)"},
-            {"name": "penalty", "size": W * a, "meaning": f"rho ||P - Pref||^2 ({info.get('mhe_regularization', '')}: "
-                                                           f"Pref the static component, or 0)"},
-            {"name": "arrival", "size": n, "meaning": "arrival cost ||e||^2 tying the first state to the previous "
-                                                      "windows (information form)"}]
-        ex.patterns += pats
-        ex.window_solver = qp
-        break                               # one window problem describes them all
-    if not objs:
-        for key, fn in fns:
-            pats, sizes = describe_casadi_solver(fn)
-            ex.variables.append({"name": f"{key}: x", "size": sizes["x"], "meaning": f"decision variables of {fn.name()}"})
-            ex.constraints.append({"name": f"{key}: g", "size": sizes["g"], "meaning": "constraints"})
-            ex.patterns += pats
+    meaning = {"P": "loads of the window's samples x axles (scaled)",
+               "c": "static component of each axle (USC carried into the horizon)",
+               "e": "deviation of the window's first state from the arrival-cost prior",
+               "stages": "per sample: state, static component, previous load, loads",
+               "terminal": "state after the window's last sample",
+               "residuals": "moment residuals r = Z - Q X - D P as variables (diagonal Hessian)"}
+    for name, blk in sorted(qp.layout_x.items(), key=lambda kv: kv[1][0]):
+        lo, hi = blk[0], blk[1]
+        if hi > lo:
+            ex.variables.append({"name": name, "size": hi - lo, "meaning": meaning.get(name, "block")})
+    layout = getattr(qp, "layout", None)
+    for name, blk in sorted(getattr(layout, "blocks", {}).items(), key=lambda kv: kv[1][0]):
+        shape = blk[2] if len(blk) > 2 else (blk[1] - blk[0], 1)
+        ex.parameters.append({"name": name, "size": blk[1] - blk[0],
+                              "meaning": f"window data, {shape[0]} x {shape[1]} (a parameter, not an unknown)"})
+    pats, sizes = describe_casadi_solver(qp.solver) if not qp.solver.is_a("Conic") else (
+        [Pattern.from_casadi("constraint matrix A", qp.a_sparsity), Pattern.from_casadi("Hessian H", qp.h_sparsity)],
+        {"x": qp.n_x, "g": qp.n_g})
+    ex.constraints.append({"name": "g", "size": sizes["g"],
+                           "meaning": "window equalities (model steps, arrival) and bounds rows"})
+    W, k, a, n = (getattr(qp, q, 0) for q in ("W", "k", "a", "n"))
+    ex.objective += [
+        {"name": "misfit", "size": W * k, "meaning": f"||Z - Q X - D P||^2 over the window's {W} samples x {k} "
+                                                      f"sensors (Eq. 3.76)"},
+        {"name": "penalty", "size": W * a, "meaning": f"rho ||P - Pref||^2 ({info.get('mhe_regularization', '')}: "
+                                                       f"Pref the static component, or 0)"},
+        {"name": "arrival", "size": n, "meaning": "arrival cost ||e||^2 tying the first state to the previous "
+                                                  "windows (information form)"}]
+    ex.patterns += pats
+    ex.window_solver = qp
     return ex
 
 
@@ -523,8 +485,6 @@ def explain(problem, record=None, method: str = "static", how: str = "record", *
     if method == "static":
         return explain_static(problem, record, how, **options)
     if method in ("dp", "dp-usc"):
-        if importlib.util.find_spec("bwim.estimators.dp") is None:
-            raise ValueError("explain: method dp: bwim.estimators.dp is not available in this installation")
         return explain_dp(problem, record, how, usc=(method == "dp-usc"), **options)
     if method == "mhe":
         return explain_mhe(problem, record, how, **options)

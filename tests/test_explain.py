@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import io
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -20,8 +19,6 @@ from bwim.record import Record
 ROOT = Path(__file__).resolve().parent.parent
 P3 = bwim.load_problem(ROOT / "problems" / "static_3axle.toml")
 P5_PATH = ROOT / "problems" / "static_5axle.toml"
-HAS_DP = importlib.util.find_spec("bwim.estimators.dp") is not None
-HAS_MHE = importlib.util.find_spec("bwim.estimators.mhe") is not None
 
 
 def crossing_record(problem, weights, rate):
@@ -79,7 +76,6 @@ def test_geometry_only_problem_is_sized_on_its_crossing():
     assert "time grid" in ex.record
 
 
-@pytest.mark.skipif(not HAS_DP, reason="bwim.estimators.dp is not in this checkout")
 @pytest.mark.parametrize("method, modes", [("dp-usc", 0), ("dp", 4)])
 def test_dp_sizes_are_those_the_dp_solves(method, modes):
     from bwim.estimators import dp
@@ -103,35 +99,18 @@ def test_dp_sizes_are_those_the_dp_solves(method, modes):
     assert jac.shape == (rec.n_samples * n_states, rec.n_samples * n_states + phi.shape[1])
 
 
-@pytest.mark.skipif(HAS_MHE, reason="bwim.estimators.mhe exists")
-def test_mhe_without_its_module_is_a_clear_error(capsys):
-    code = cli.main(["explain", str(ROOT / "problems" / "static_3axle.toml"), "--method", "mhe"])
-    assert code == 2
-    assert "bwim.estimators.mhe is not available" in capsys.readouterr().err
-
-
-@pytest.mark.skipif(not HAS_MHE, reason="bwim.estimators.mhe is not in this checkout yet")
-def test_mhe_explanation_names_its_blocks():
-    from bwim.estimators import mhe
-
+def test_mhe_explanation_names_the_blocks_of_the_window_problem_it_solved():
     rec = crossing_record(P3, [60e3, 95e3, 95e3], rate=100.0)
-    try:
-        ex = explain.explain(P3, rec, "mhe", regularization=1e-2)
-    except ValueError as exc:
-        if "exposes neither" in str(exc) and not hasattr(mhe, "describe_problem"):
-            pytest.skip("bwim.estimators.mhe exposes neither describe_problem() nor its window solver in "
-                        "Estimate.info (info['window_solver']): nothing to explain yet")
-        raise
+    ex = explain.explain(P3, rec, "mhe", regularization=1e-2)
     assert ex.variables and all(v["size"] >= 0 for v in ex.variables)
     solvers = [p for p in ex.patterns if p.name.startswith(("Hessian", "constraint matrix", "Jacobian"))]
     assert solvers
     # the blocks add up to the solver's decision variables
     hess = [p for p in ex.patterns if p.name.startswith("Hessian")][0]
     assert sum(v["size"] for v in ex.variables) == hess.shape[0]
-    qp = getattr(ex, "window_solver", None)
-    if qp is not None:                     # the window problem the estimator built and caches
-        assert qp in getattr(mhe, "_QP_CACHE", {}).values()
-        assert hess.shape[0] == qp.n_x
+    qp = ex.window_solver                  # the estimator's own window problem (info["window_qp"])
+    assert hess.shape[0] == qp.n_x
+    assert qp.solver.is_a("Conic") or qp.solver.is_a("Nlpsol")
 
 
 def test_pattern_text_marks_the_nonzeros():

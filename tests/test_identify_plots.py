@@ -1,7 +1,6 @@
 """``bwim identify --plot``: fit, identified against true loads, the L-curve / GCV curve."""
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,6 @@ from bwim.estimate import Estimate
 from bwim.plots import lambda_curve, plot_estimate_extras
 
 ROOT = Path(__file__).resolve().parent.parent
-HAS_DP = importlib.util.find_spec("bwim.estimators.dp") is not None
 
 SMALL = """
 [bridge]
@@ -59,7 +57,6 @@ def test_static_plot_has_the_fit_and_no_loads(tmp_path):
     assert not (out / "loads.png").exists() and not (out / "lcurve.png").exists()
 
 
-@pytest.mark.skipif(not HAS_DP, reason="bwim.estimators.dp is not in this checkout")
 @pytest.mark.parametrize("lam, curve", [("lcurve", "lcurve.png"), ("gcv", "gcv.png")])
 def test_dp_plots_loads_against_truth_and_the_lambda_curve(tmp_path, lam, curve):
     problem, sim = simulate(tmp_path)

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib.util
 import io
 import json
 from contextlib import redirect_stdout
@@ -189,18 +188,6 @@ def test_dask_local_cluster_gives_the_same_rows(reference_run, tmp_path):
     assert_same_rows(comparable(reference_run["rows"]), comparable(rows_of(tmp_path / "dask" / "results.csv")))
 
 
-@pytest.mark.skipif(importlib.util.find_spec("bwim.estimators.mhe") is not None,
-                    reason="bwim.estimators.mhe exists: the method is not skipped")
-def test_a_method_whose_estimator_is_missing_is_skipped_with_the_reason(tmp_path):
-    path = write_study(tmp_path, extra_methods='[[methods]]\nmethod = "mhe"\n')
-    run = study.run_study(study.load_study(path), tmp_path / "o", workers=0, limit=1, progress=False)
-    assert "bwim.estimators.mhe" in run.skipped["mhe"]
-    assert {r["method"] for r in rows_of(tmp_path / "o" / "results.csv")} == {"static", "static-sqpmethod"}
-    assert "method `mhe` skipped" in (tmp_path / "o" / "report.md").read_text()
-
-
-@pytest.mark.skipif(importlib.util.find_spec("bwim.estimators.dp") is None,
-                    reason="bwim.estimators.dp is not in this checkout")
 def test_dp_usc_rows_have_load_errors(tmp_path):
     path = write_study(tmp_path, extra_methods='[[methods]]\nmethod = "dp-usc"\nregularization = 1e-3\nmodes = 8\n')
     run = study.run_study(study.load_study(path), tmp_path / "o", workers=0, limit=1, progress=False)

@@ -1270,6 +1270,9 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         "window_solve_times_s": res.solve_times.tolist(),
         "samples_on_span": stages.active.sum(axis=0).tolist(),
         "load_scale_N": res.info["load_scale_N"],
+        # the built window problem itself (not serialisable: summary.json leaves it out), for
+        # `bwim explain --method mhe` and for users who want its CasADi solver or sparsity
+        "window_qp": window_qp(res.structure)[0],
     })
     its = [int(i) for i in res.iterations]
     known = all(i >= 0 for i in its)
