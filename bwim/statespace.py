@@ -33,7 +33,9 @@ is the caller's choice: :func:`record_stages` takes the axle positions at the
 interval's centre ``t_j + h/2`` by default (second-order in h; the positions at ``t_j``, as the
 chapter writes ``H(x_i(t_j))``, leave the load ``v h / 2`` behind, which measured 1.1 % moment error
 against the forward model at 200 Hz and 40 m/s instead of 0.23 %).  Being the mean load over
-the interval, ``P_j`` is closest to the true force at ``t_j + h/2``.
+the interval, ``P_j`` is closest to the true force at ``t_j + h/2``; the estimators report the
+force at ``t_j`` as ``(P_{j-1} + P_j) / 2`` (:func:`loads_at_samples`) and keep the ``P_j`` as
+``Estimate.interval_loads``.
 
 **Output** (Eqs. 3.54, 3.75).  The sagging moment at the sensors at ``t_j``::
 
