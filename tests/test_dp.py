@@ -16,6 +16,8 @@ from bwim.problem import problem_from_dict
 from bwim.record import Record
 from bwim.statespace import StateSpaceModel, loads_at_samples, model_for_problem, record_stages
 
+from factories import geometry_problem
+
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = BridgeParameters(span=20.0, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
                          damping_ratio=0.02, elements=8)
@@ -139,18 +141,6 @@ def test_usc_that_does_not_converge_raises_solve_error():
 
 
 # ------------------------------------------------------------------ same-model recovery
-def geometry_problem(bridge, sensors, spacings, speed, sampling_rate=100.0, extra_ident=None):
-    data = {"bridge": {"span": bridge.span, "flexural_rigidity": bridge.flexural_rigidity,
-                       "mass_per_length": bridge.mass_per_length,
-                       "damping_ratio": bridge.damping_ratio, "elements": bridge.elements},
-            "vehicle": {"axle_spacings": list(spacings), "speed": speed},
-            "sensors": {"positions": list(sensors)},
-            "measurement": {"sampling_rate": sampling_rate}}
-    if extra_ident:
-        data["identification"] = dict(extra_ident)
-    return problem_from_dict(data)
-
-
 def test_loads_from_the_same_discrete_model_come_back_within_one_percent():
     bridge = BridgeParameters(30.0, 1.274916e11, 12000.0, 0.02, 12)
     prob = geometry_problem(bridge, [7.5, 15.0, 22.5], [4.26], 20.0, sampling_rate=200.0)

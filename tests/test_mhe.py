@@ -19,21 +19,13 @@ from bwim.problem import problem_from_dict
 from bwim.record import Record
 from bwim.statespace import model_for_problem, record_stages
 
+from factories import geometry_problem
+
 ROOT = Path(__file__).resolve().parent.parent
 SMALL = BridgeParameters(span=20.0, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
                          damping_ratio=0.02, elements=8)
 SENSORS = [5.0, 10.0, 14.0]
 SOLVER_FORMS = [(s, f) for s in M.SUPPORTED_SOLVERS for f in M._SOLVER_FORMULATIONS[s]]
-
-
-def geometry_problem(bridge, sensors, spacings, speed, sampling_rate=100.0):
-    data = {"bridge": {"span": bridge.span, "flexural_rigidity": bridge.flexural_rigidity,
-                       "mass_per_length": bridge.mass_per_length,
-                       "damping_ratio": bridge.damping_ratio, "elements": bridge.elements},
-            "vehicle": {"axle_spacings": list(spacings), "speed": speed},
-            "sensors": {"positions": list(sensors)},
-            "measurement": {"sampling_rate": sampling_rate}}
-    return problem_from_dict(data)
 
 
 @lru_cache(maxsize=None)
