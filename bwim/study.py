@@ -58,7 +58,6 @@ import copy
 import csv
 from dataclasses import dataclass, field
 import hashlib
-import importlib.util
 import itertools
 import json
 import math
@@ -73,8 +72,6 @@ import numpy as np
 RESULTS_FILE = "results.csv"
 REPORT_FILE = "report.md"
 DISTRIBUTIONS = ("uniform", "loguniform", "normal", "integers", "choice")
-_METHOD_MODULES = {"static": "bwim.estimators.static", "dp": "bwim.estimators.dp",
-                   "dp-usc": "bwim.estimators.dp", "mhe": "bwim.estimators.mhe"}
 _STUDY_KEYS = {"name", "problem", "seed", "scenarios"}
 _TIMING_COLUMNS = ("simulate_time_s", "identify_time_s", "solve_time_s")
 
@@ -92,13 +89,6 @@ class MethodSpec:
     @property
     def options_json(self) -> str:
         return json.dumps(self.options, sort_keys=True)
-
-    def available(self) -> tuple[bool, str]:
-        """Whether the estimator's module is present in this installation, and why not."""
-        module = _METHOD_MODULES[self.method]
-        if importlib.util.find_spec(module) is None:
-            return False, f"{module} is not available in this installation"
-        return True, ""
 
 
 @dataclass(frozen=True)
@@ -565,14 +555,13 @@ class _Progress:
 
 @dataclass
 class StudyRun:
-    """What a run did: rows computed now, rows found done, wall time, workers, skipped methods."""
+    """What a run did: rows computed now, rows found done, wall time, workers."""
 
     out: Path
     computed: int
     reused: int
     wall_time_s: float
     workers: int | str
-    skipped: dict
     classes: dict = field(default_factory=dict)
     report: Path | None = None
 
@@ -672,14 +661,7 @@ def run_study(study: Study, out, scheduler=None, workers: int | None = None, lim
 def _run(study, out, client, workers, limit, progress, report) -> StudyRun:
     out.mkdir(parents=True, exist_ok=True)
     scenarios = study.scenarios[:limit] if limit else study.scenarios
-    skipped, methods = {}, []
-    for m in study.methods:
-        ok, why = m.available()
-        if ok:
-            methods.append(m)
-        else:
-            skipped[m.label] = why
-            print(f"study: method {m.label!r} skipped: {why}", file=sys.stderr)
+    methods = study.methods
     path = out / RESULTS_FILE
     done, header = _prepare_results(path, study)
     tasks = []
@@ -708,7 +690,7 @@ def _run(study, out, client, workers, limit, progress, report) -> StudyRun:
                 _execute_local(tasks, workers, on_rows)
     wall = time.perf_counter() - t0
     run = StudyRun(out=out, computed=counts["rows"], reused=reused, wall_time_s=wall,
-                   workers=("dask" if client is not None else workers), skipped=skipped)
+                   workers=("dask" if client is not None else workers))
     if report:
         from .study_report import write_report
 
@@ -732,8 +714,6 @@ def main(args) -> int:
     print(f"study {study.name}: {run.computed} rows computed, {run.reused} already in "
           f"{run.out / RESULTS_FILE}, {run.wall_time_s:.1f} s on "
           f"{'a Dask cluster' if run.workers == 'dask' else f'{run.workers} worker process(es)'}")
-    for label, why in run.skipped.items():
-        print(f"  {label}: skipped ({why})")
     if run.classes:
         print(f"COST 323 classes ({study.test_conditions}, environment {study.environment}):")
         for label, cls in run.classes.items():

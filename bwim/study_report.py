@@ -189,8 +189,6 @@ def write_report(study, rows, out, run) -> tuple[Path, dict]:
              f"done, in {run.wall_time_s:.1f} s on "
              f"{'a Dask cluster' if run.workers == 'dask' else f'{run.workers} local worker process(es)'}.",
              "", "Varied: " + (", ".join(f"`{k}`" for k in study.varied) or "nothing") + ".", ""]
-    for lab, why in run.skipped.items():
-        lines.append(f"- method `{lab}` skipped: {why}")
     codes = sorted({r.get("code", "") for r in rows})
     if len(codes) > 1:
         lines.append(f"- the rows were computed by {len(codes)} versions of the bwim sources "

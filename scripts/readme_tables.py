@@ -74,7 +74,7 @@ def accuracy_table(study_file: Path, out: Path) -> str:
     for m in study.methods:
         mine = [r for r in rows if r["method"] == m.label]
         if not mine:
-            lines.append(f"| {m.label} | not run: {run.skipped.get(m.label, 'no rows')} |||||||")
+            lines.append(f"| {m.label} | not run: no rows |||||||")
             continue
         e = criterion_errors(mine)
         axles = [*e["single"], *e["axle_of_group"]]
