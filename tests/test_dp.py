@@ -399,3 +399,38 @@ def test_identify_cli_writes_lambda_usc_iterations_and_load_errors(tmp_path):
     assert len(summary["load_errors_percent"]) == 2 and all(e < 10 for e in summary["load_errors_percent"])
     header = (tmp_path / "loads.csv").read_text().splitlines()[0]
     assert header == "t,P_1,P_2"
+
+
+def test_dense_prior_helpers_reject_mismatched_inputs():
+    from bwim.vehicle import MovingForce
+
+    forces = (MovingForce(offset=0.0, static=1e4, harmonics=((1e3, 5.0, 0.0),)),)
+    with pytest.raises(ValueError, match="axle indices"):
+        D.harmonic_prior_covariance(forces, [0.0, 0.1], [0, 1])
+    with pytest.raises(ValueError, match="one length"):
+        D.harmonic_prior_covariance(forces, [0.0, 0.1], [0])
+    Phi = np.ones((4, 2))
+    with pytest.raises(ValueError, match="rows"):
+        D.gaussian_prior_loads(Phi, np.ones(3), 1.0, np.eye(2), np.ones((2, 1)))
+    with pytest.raises(ValueError, match="noise_variance must be positive"):
+        D.gaussian_prior_loads(Phi, np.ones(4), 0.0, np.eye(2), np.ones((2, 1)))
+
+
+def test_harmonic_prior_covariance_matches_random_phase_draws():
+    # f_a(t) = sum_k A_ak sin(w_k t + phi_ak + theta_k), theta_k uniform and shared by the forces:
+    # the sample covariance of many draws tends to the closed form
+    from bwim.vehicle import MovingForce
+
+    forces = (MovingForce(offset=0.0, static=2e4, harmonics=((2e3, 5.0, 0.0), (1e3, 20.0, 0.3))),
+              MovingForce(offset=4.0, static=2e4, harmonics=((-2e3, 5.0, 0.0), (1e3, 25.0, 0.0))))
+    times = np.tile(np.linspace(0.0, 0.3, 7), 2)
+    axle = np.repeat([0, 1], 7)
+    C = D.harmonic_prior_covariance(forces, times, axle)
+    rng = np.random.default_rng(3)
+    freqs = sorted({f for force in forces for _, f, _ in force.harmonics})
+    theta = dict(zip(freqs, rng.uniform(0, 2 * np.pi, (len(freqs), 40000))))
+    draws = np.zeros((times.size, 40000))
+    for j, (t, a) in enumerate(zip(times, axle)):
+        for amp, f, ph in forces[a].harmonics:
+            draws[j] += amp * np.sin(2 * np.pi * f * t + ph + theta[f])
+    np.testing.assert_allclose(draws @ draws.T / draws.shape[1], C, atol=0.03 * np.abs(C).max())

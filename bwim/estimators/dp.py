@@ -576,6 +576,12 @@ def harmonic_prior_covariance(forces, times, axle) -> np.ndarray:
     """
     times = np.asarray(times, dtype=float)
     axle = np.asarray(axle, dtype=int)
+    if times.ndim != 1 or axle.shape != times.shape:
+        raise ValueError(f"harmonic_prior_covariance: times and axle must be 1-D of one length, got "
+                         f"{times.shape} and {axle.shape}")
+    if axle.size and (axle.min() < 0 or axle.max() >= len(forces)):
+        raise ValueError(f"harmonic_prior_covariance: axle indices must lie in 0..{len(forces) - 1}, "
+                         f"got {axle.min()}..{axle.max()}")
     dt = times[:, None] - times[None, :]
     C = np.zeros(dt.shape)
     for a, fa in enumerate(forces):
