@@ -171,7 +171,7 @@ def from_csv(path, n_sensors: int | None = None) -> InfluenceLines:
     ``x`` [m] from the left support, strictly increasing; ``IL_j`` [m] (N m per N).  Errors name
     the file and the column.  With ``n_sensors`` the number of IL columns is checked too.
     """
-    from .io import numbered_columns, read_csv_columns
+    from .io import increasing_column, numbered_columns, read_csv_columns
 
     path = Path(path)
     cols = read_csv_columns(path, what="influence-line file")
@@ -181,14 +181,7 @@ def from_csv(path, n_sensors: int | None = None) -> InfluenceLines:
     if n_sensors is not None and len(names) != n_sensors:
         raise ValueError(f"influence-line file {path}: {len(names)} IL column(s) "
                          f"({', '.join(names)}) but the problem has {n_sensors} sensor(s)")
-    x = cols["x"]
-    if x.size < 2:
-        raise ValueError(f"influence-line file {path}: needs at least 2 rows, got {x.size}")
-    bad = np.flatnonzero(np.diff(x) <= 0)
-    if bad.size:
-        i = int(bad[0])
-        raise ValueError(f"influence-line file {path}: column 'x' must increase strictly, but line "
-                         f"{i + 3} has x = {x[i + 1]!r} after {x[i]!r}")
+    x = increasing_column(cols, "x", path, "influence-line file")
     return InfluenceLines(x, np.column_stack([cols[n] for n in names]), source=str(path))
 
 

@@ -89,18 +89,23 @@ def numbered_columns(cols: dict, prefix: str, path, what: str) -> list[str]:
     return [found[i] for i in sorted(found)]
 
 
+def increasing_column(cols: dict, name: str, path, what: str, unit: str = "", rows: str = "rows") -> np.ndarray:
+    """Column ``name`` with at least 2 ``rows``, strictly increasing; errors give the file line."""
+    x = cols[name]
+    if x.size < 2:
+        raise ValueError(f"{what} {path}: needs at least 2 {rows}, got {x.size}")
+    bad = np.flatnonzero(np.diff(x) <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"{what} {path}: column '{name}' must increase strictly, but line {i + 3} has "
+                         f"{name} = {x[i + 1]!r}{unit} after {name} = {x[i]!r}{unit}")
+    return x
+
+
 def _time_column(cols: dict, path, what: str, layout: str) -> np.ndarray:
     if "t" not in cols:
         raise ValueError(f"{what} {path}: missing column 't' (expected {layout}; found: {', '.join(cols)})")
-    t = cols["t"]
-    if t.size < 2:
-        raise ValueError(f"{what} {path}: needs at least 2 samples, got {t.size}")
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        i = int(bad[0])
-        raise ValueError(f"{what} {path}: column 't' must increase strictly, but line {i + 3} has "
-                         f"t = {t[i + 1]!r} s after t = {t[i]!r} s")
-    return t
+    return increasing_column(cols, "t", path, what, " s", rows="samples")
 
 
 def _check_sensor_count(k: int, problem, path, what: str) -> None:

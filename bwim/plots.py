@@ -15,6 +15,14 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path: Path, paths: list) -> None:
+    """Lay out, write (120 dpi) and close ``fig``, adding ``path`` to ``paths``."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    paths.append(path)
+
+
 def plot_record(record, out_dir) -> list[Path]:
     """Axle forces and sensor moments against time, as PNGs in ``out_dir``; returns the paths."""
     plt = _pyplot()
@@ -31,10 +39,7 @@ def plot_record(record, out_dir) -> list[Path]:
         ax.set_ylabel("axle force [kN]")
         ax.set_title("Axle forces (dashed: static loads)")
         ax.legend()
-        fig.tight_layout()
-        paths.append(out_dir / "axle_forces.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        _save(plt, fig, out_dir / "axle_forces.png", paths)
     fig, ax = plt.subplots(figsize=(8, 4))
     for j in range(record.n_sensors):
         line, = ax.plot(record.t, record.measured_moments[:, j] / 1e3, lw=0.8,
@@ -45,10 +50,7 @@ def plot_record(record, out_dir) -> list[Path]:
     ax.set_ylabel("sagging moment [kN m]")
     ax.set_title("Bending moments at the sensors")
     ax.legend()
-    fig.tight_layout()
-    paths.append(out_dir / "moments.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    _save(plt, fig, out_dir / "moments.png", paths)
     return paths
 
 
@@ -108,10 +110,7 @@ def plot_estimate_extras(out_dir, estimate, truth=None) -> list[Path]:
         ax.set_title(f"{estimate.method}: identified" + (" against true" if truth is not None else "")
                      + " axle loads (dotted: weights, Eq. 3.87)")
         ax.legend(fontsize=8, ncol=2)
-        fig.tight_layout()
-        paths.append(out_dir / "loads.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        _save(plt, fig, out_dir / "loads.png", paths)
     curve = lambda_curve(estimate.info)
     if curve is not None and curve["selection"] == "lcurve":
         plt = _pyplot()
@@ -126,10 +125,7 @@ def plot_estimate_extras(out_dir, estimate, truth=None) -> list[Path]:
         ax.set_xlabel("residual norm ||Z - Z_hat|| [N m]")
         ax.set_ylabel("solution norm [N]")
         ax.set_title(f"L-curve ({estimate.method})")
-        fig.tight_layout()
-        paths.append(out_dir / "lcurve.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        _save(plt, fig, out_dir / "lcurve.png", paths)
     if curve is not None and curve["selection"] == "gcv" and curve["gcv"] is not None:
         plt = _pyplot()
         fig, ax = plt.subplots(figsize=(5.5, 4.0))
@@ -140,8 +136,5 @@ def plot_estimate_extras(out_dir, estimate, truth=None) -> list[Path]:
         ax.set_xlabel("lambda")
         ax.set_ylabel("GCV")
         ax.set_title(f"Generalized cross-validation ({estimate.method})")
-        fig.tight_layout()
-        paths.append(out_dir / "gcv.png")
-        fig.savefig(paths[-1], dpi=120)
-        plt.close(fig)
+        _save(plt, fig, out_dir / "gcv.png", paths)
     return paths

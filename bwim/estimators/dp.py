@@ -679,13 +679,10 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
         USC did not converge within ``usc_max_iterations``.
     """
     t_start = time.perf_counter()
-    ignored = {k for k, v in unused.items() if v is not None}
-    if ignored:
-        raise ValueError(f"identify (method dp/dp-usc): option(s) {', '.join(sorted(ignored))} do not "
-                         f"apply to Method II")
     settings = method_two_settings(problem, regularization=regularization, modes=modes,
                                    lambda_grid=lambda_grid, static_correction=static_correction,
-                                   load_position=load_position, coordinates=coordinates)
+                                   load_position=load_position, coordinates=coordinates,
+                                   unused=unused, method="dp/dp-usc")
     extra = identification_extra(problem)
     tol = float(usc_tolerance if usc_tolerance is not None else extra.get("usc_tolerance", 1e-8))
     if not (math.isfinite(tol) and tol > 0):

@@ -84,9 +84,15 @@ class MethodTwoSettings:
 
 
 def method_two_settings(problem, regularization=None, modes=None, lambda_grid=None,
-                        static_correction=None, load_position=None,
-                        coordinates=None) -> MethodTwoSettings:
-    """Resolve the shared settings: keyword, else the problem's ``[identification]``, else default."""
+                        static_correction=None, load_position=None, coordinates=None,
+                        unused: dict | None = None, method: str = "Method II") -> MethodTwoSettings:
+    """Resolve the shared settings: keyword, else the problem's ``[identification]``, else default.
+
+    ``unused``: the other keyword options the estimator was given and does not take; any that is
+    set is a ValueError naming it and ``method``."""
+    ignored = sorted(k for k, v in (unused or {}).items() if v is not None)
+    if ignored:
+        raise ValueError(f"identify (method {method}): option(s) {', '.join(ignored)} do not apply")
     ident = problem.identification
     extra = identification_extra(problem)
     if regularization is None:
@@ -141,10 +147,11 @@ class RecordModel:
                 "model_build_time_s": self.build_time_s}
 
 
-def record_model(problem, record, settings: MethodTwoSettings) -> RecordModel:
-    """Check the record (:func:`bwim.statespace.uniform_record`), build (or reuse) the model and
-    its stages; a ValueError if an axle never reaches the span within the record."""
-    t, z, h = uniform_record(problem, record)
+def record_model(problem, record, settings: MethodTwoSettings, samples=None) -> RecordModel:
+    """Check the record (:func:`bwim.statespace.uniform_record`, or its result given as
+    ``samples``), build (or reuse) the model and its stages; a ValueError if an axle never
+    reaches the span within the record."""
+    t, z, h = uniform_record(problem, record) if samples is None else samples
     t0 = time.perf_counter()
     model = model_for_problem(problem, h, modes=settings.modes, static_correction=settings.static_correction,
                               coordinates=settings.coordinates)

@@ -812,6 +812,7 @@ class MHEResult:
     build_time: float
     cache_hit: bool
     structure: WindowStructure
+    window_qp: "WindowQP"             # the window problem solved, built once per structure
     last_window_loads: np.ndarray     # (W, a) [N], the last window's whole solution
     info: dict = field(default_factory=dict)
 
@@ -1017,7 +1018,7 @@ class MovingHorizonEstimator:
         return MHEResult(loads=loads, fitted=fitted, static_component=np.asarray(last_c) * ps,
                          window_starts=starts, statuses=statuses, iterations=iters,
                          solve_times=solve_times, window_times=window_times,
-                         build_time=qp.build_time, cache_hit=hit, structure=self.structure,
+                         build_time=qp.build_time, cache_hit=hit, structure=self.structure, window_qp=qp,
                          last_window_loads=last_window, info={"load_scale_N": ps})
 
 
@@ -1171,13 +1172,10 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         A window's solver failed.
     """
     t_start = time.perf_counter()
-    ignored = {k for k, v in unused.items() if v is not None}
-    if ignored:
-        raise ValueError(f"identify (method mhe): option(s) {', '.join(sorted(ignored))} do not apply "
-                         f"to the moving-horizon estimator")
     settings = method_two_settings(problem, regularization=regularization, modes=modes,
                                    lambda_grid=lambda_grid, static_correction=static_correction,
-                                   load_position=load_position, coordinates=coordinates)
+                                   load_position=load_position, coordinates=coordinates,
+                                   unused=unused, method="mhe")
     ident = problem.identification
     extra = identification_extra(problem)
     if solver is None:
@@ -1222,7 +1220,7 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         step = extra.get("mhe_step", max(1, W // DEFAULT_STEP_FRACTION))
     s = _check_step(_samples("mhe_step", step, h, 1), W)
 
-    rm = record_model(problem, record, settings)
+    rm = record_model(problem, record, settings, samples=(t, z, h))
     model, stages = rm.model, rm.stages
     info = rm.info(settings)
     usc = mhe_regularization == "usc"
@@ -1272,7 +1270,7 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         "load_scale_N": res.info["load_scale_N"],
         # the built window problem itself (not serialisable: summary.json leaves it out), for
         # `bwim explain --method mhe` and for users who want its CasADi solver or sparsity
-        "window_qp": window_qp(res.structure)[0],
+        "window_qp": res.window_qp,
     })
     its = [int(i) for i in res.iterations]
     known = all(i >= 0 for i in its)
