@@ -5,9 +5,9 @@
 """
 from __future__ import annotations
 
-from .estimate import Estimate
-from .problem import Problem
-from .record import Record
+from bwim.estimate import Estimate
+from bwim.problem import Problem
+from bwim.record import Record
 
 METHODS = ("static", "dp", "dp-usc", "mhe")
 
@@ -18,8 +18,8 @@ def simulate(problem: Problem, progress=None) -> Record:
     A second call with a problem of the same structure reuses the built CasADi graph.
     ``progress(done, total)`` is called as the crossing advances, if given.
     """
-    from .interaction import simulate_crossing
-    from .measurement import measure
+    from bwim.model.interaction import simulate_crossing
+    from bwim.model.measurement import measure
 
     return measure(problem, simulate_crossing(problem, progress=progress))
 
@@ -36,13 +36,13 @@ def identify(problem: Problem, record: Record, method: str = "static", **options
     if method not in METHODS:
         raise ValueError(f"identify: method must be one of {', '.join(METHODS)}, got {method!r}")
     if method == "static":
-        from .estimators.static import identify_static
+        from bwim.estimators.static import identify_static
 
         return identify_static(problem, record, **options)
     if method in ("dp", "dp-usc"):
-        from .estimators.dp import identify_dp
+        from bwim.estimators.dp import identify_dp
 
         return identify_dp(problem, record, usc=(method == "dp-usc"), **options)
-    from .estimators.mhe import identify_mhe
+    from bwim.estimators.mhe import identify_mhe
 
     return identify_mhe(problem, record, **options)

@@ -87,9 +87,9 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from .threads import single_threaded
-from .influence import InfluenceLines
-from .validation import check_finite, check_finite_array, check_positive
+from bwim.threads import single_threaded
+from bwim.influence import InfluenceLines
+from bwim.validation import check_finite, check_finite_array, check_positive
 
 QUANTITIES = ("moment", "strain")
 _LOG_LAMBDA_RANGE = (-10.0, 8.0)
@@ -207,7 +207,7 @@ class CalibrationRun:
 
     def record(self, sensor_positions):
         """The run as a :class:`~bwim.record.Record` (for Method I)."""
-        from .record import Record
+        from bwim.record import Record
 
         return Record(t=np.array(self.t), measured_moments=np.array(self.measured),
                       sensor_positions=np.asarray(sensor_positions, dtype=float),
@@ -394,7 +394,7 @@ class Calibration:
 
     def write_csv(self, path) -> Path:
         """Write ``x, IL_1..IL_k`` (what ``bwim identify --influence-lines`` reads)."""
-        from .io import write_csv
+        from bwim.io import write_csv
 
         path = Path(path)
         cols = {"x": self.positions}
@@ -771,8 +771,8 @@ def run_problem(problem, run: CalibrationRun):
 
 def _reweigh(problem, run: CalibrationRun, rep: RunReport, il: InfluenceLines) -> RunReport:
     """Method I (Eq. 3.58) on the run with the calibrated line; errors by Eq. 3.88."""
-    from .estimators.static import SOLVERS, identify_static
-    from .metrics import weight_error_percent
+    from bwim.estimators.static import SOLVERS, identify_static
+    from bwim.scoring import weight_error_percent
 
     solver = problem.identification.solver
     est = identify_static(run_problem(problem, run), run.record(problem.sensor_positions),
@@ -815,8 +815,8 @@ def load_runs(path, problem) -> tuple[tuple[CalibrationRun, ...], dict]:
 
     Every error names the file, the run and the key.
     """
-    from .io import read_measurements
-    from .problem import load_vehicle, read_toml
+    from bwim.io import read_measurements
+    from bwim.problem import load_vehicle, read_toml
 
     data, path = read_toml(path, "runs file")
     label = f"runs file {path}"
@@ -899,7 +899,7 @@ def load_runs(path, problem) -> tuple[tuple[CalibrationRun, ...], dict]:
 
 def model_lines(problem):
     """The model's static lines at the problem's bridge: (FE beam, closed form Eq. 3.56)."""
-    from . import influence
+    from bwim import influence
 
     return (influence.resolve(problem, "fe"), influence.resolve(problem, "closed-form"))
 
@@ -916,7 +916,7 @@ def plot_calibration(calibration: Calibration, problem, path) -> Path:
     """Calibrated lines against the model's (FE beam; the closed form too when the supports are
     not simple), one panel a sensor.  A strain line is compared with the model's moment line
     scaled by the least-squares factor (an estimate of gamma / EI)."""
-    from .plots import _pyplot
+    from bwim.plots import _pyplot
 
     plt = _pyplot()
     fe, cf = model_lines(problem)
@@ -953,7 +953,7 @@ def run_calibrate(args) -> int:
     trucks re-weighed by Method I, and the difference from the model's line) and, with
     ``--plot``, ``IL.png`` (calibrated against model lines).
     """
-    from .problem import load_problem
+    from bwim.problem import load_problem
 
     problem = load_problem(args.problem)
     runs, settings = load_runs(args.runs, problem)

@@ -29,8 +29,8 @@ class Estimate:
     loads : (n_t, n_axles) identified time-varying axle loads [N] at the times ``t`` (Method II),
         NaN while an axle is off the span; None for Method I.
     interval_loads : (n_t, n_axles) the unknowns Method II solves for: P_j, the load held over
-        [t_j, t_{j+1}) (:mod:`bwim.statespace`); ``loads`` is
-        :func:`bwim.statespace.loads_at_samples` of them.  Bounds apply to these.
+        [t_j, t_{j+1}) (:mod:`bwim.model.statespace`); ``loads`` is
+        :func:`bwim.model.statespace.loads_at_samples` of them.  Bounds apply to these.
     fitted_moments : (n_t, k) the model's moments at the estimate [N m].
     info : method-specific extras (lambda, USC iterations, ...).
     """

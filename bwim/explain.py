@@ -9,8 +9,8 @@ and of the Hessian of the Lagrangian.
   estimator itself solves); the sizes and the sparsity patterns are read from it (its oracle
   ``(x, p) -> (f, g)`` and its ``nlp_hess_l``), not re-derived.
 * ``dp`` / ``dp-usc`` (Method II, Eqs. 3.72-3.85): the regularised least-squares problem the
-  dynamic programme solves, over the stages :func:`bwim.statespace.record_stages` builds for
-  the record from the state-space model (:func:`bwim.statespace.model_for_problem`): the loads of
+  dynamic programme solves, over the stages :func:`bwim.model.statespace.record_stages` builds for
+  the record from the state-space model (:func:`bwim.model.statespace.model_for_problem`): the loads of
   the axles on the span at each sample and the bridge states, tied by the model's equations; shown
   in its sparse form (states as variables, a banded KKT system) and in its condensed form (states
   eliminated: the dense stacked system ``Z = Phi P``).  DP solves it without forming either.
@@ -194,14 +194,14 @@ def plot(ex: Explanation, path) -> Path:
 # ====================================================================== the record
 def record_for(problem, measurements=None):
     """The record to size the problem on: the file, the problem simulated, or its time grid."""
-    from .record import Record
+    from bwim.record import Record
 
     if measurements is not None:
-        from .io import read_measurements
+        from bwim.io import read_measurements
 
         return read_measurements(measurements, problem), f"measurements file {measurements}"
     if problem.vehicle is not None or problem.forces is not None or problem.traffic:
-        from . import api
+        from bwim import api
 
         rec = api.simulate(problem)
         how = "the problem simulated"
@@ -251,7 +251,7 @@ def describe_casadi_solver(fn) -> tuple[list[Pattern], dict]:
 # ====================================================================== Method I
 def explain_static(problem, record, how="record", solver=None, influence_lines=None, **_) -> Explanation:
     """The Method I NLP (Eq. 3.58) as the estimator builds it for ``record``."""
-    from .estimators import static
+    from bwim.estimators import static
 
     if solver is None:
         solver = problem.identification.solver
@@ -304,7 +304,7 @@ def explain_static(problem, record, how="record", solver=None, influence_lines=N
 def explain_dp(problem, record, how="record", usc=True, regularization=None, modes=None,
                static_correction=None, load_position=None, **_) -> Explanation:
     """The regularised least-squares problem DP (and DP+USC) solves for ``record``."""
-    from .estimators import method_two
+    from bwim.estimators import method_two
 
     settings = method_two.method_two_settings(problem, regularization=regularization, modes=modes,
                                               static_correction=static_correction,
@@ -428,7 +428,7 @@ def explain_mhe(problem, record, how="record", **options) -> Explanation:
     """The window QP the moving-horizon estimator builds and solves for ``record``: its blocks of
     variables and parameters, and the sparsity of its Hessian and constraint matrix, read from the
     estimator's own problem (``Estimate.info["window_qp"]``, :class:`bwim.estimators.mhe.WindowQP`)."""
-    from . import api
+    from bwim import api
 
     est = api.identify(problem, record, method="mhe", **options)
     info = est.info or {}
@@ -493,7 +493,7 @@ def explain(problem, record=None, method: str = "static", how: str = "record", *
 
 def main(args) -> int:
     """``bwim explain`` (see :func:`bwim.cli.build_parser`)."""
-    from .problem import load_problem
+    from bwim.problem import load_problem
 
     problem = load_problem(args.problem)
     record, how = record_for(problem, args.measurements)

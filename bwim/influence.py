@@ -9,7 +9,7 @@ crossing by superposing the axles (Eq. 3.57)::
 Three sources give the same :class:`InfluenceLines` type:
 
 * :func:`closed_form`: the triangle of a simply supported span (Eq. 3.56);
-* :func:`from_beam`: the FE beam of :mod:`bwim.bridge`, ``IL(x) = Q K_b^-1 H(x) + D(x)``
+* :func:`from_beam`: the FE beam of :mod:`bwim.model.bridge`, ``IL(x) = Q K_b^-1 H(x) + D(x)``
   (Eqs. 3.37, 3.54), exact for the Euler-Bernoulli beam at any support condition the beam has;
 * :func:`from_csv`: a calibrated line supplied as a CSV file with the header ``x, IL_1..IL_k``.
 
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .validation import check_finite_array, check_positive
+from bwim.validation import check_finite_array, check_positive
 
 
 @dataclass(frozen=True)
@@ -144,11 +144,11 @@ def beam_values(beam, sensor_positions, x) -> np.ndarray:
 
 
 def from_beam(beam, sensor_positions, positions=None, points_per_element: int = 8) -> InfluenceLines:
-    """Influence lines computed from an FE :class:`~bwim.bridge.Beam`.
+    """Influence lines computed from an FE :class:`~bwim.model.bridge.Beam`.
 
     Parameters
     ----------
-    beam : bwim.bridge.Beam
+    beam : bwim.model.bridge.Beam
     sensor_positions : (k,) [m]
     positions : (n_x,) array, optional
         Where to tabulate [m].  Default: every node, every sensor and ``points_per_element - 1``
@@ -171,7 +171,7 @@ def from_csv(path, n_sensors: int | None = None) -> InfluenceLines:
     ``x`` [m] from the left support, strictly increasing; ``IL_j`` [m] (N m per N).  Errors name
     the file and the column.  With ``n_sensors`` the number of IL columns is checked too.
     """
-    from .io import increasing_column, numbered_columns, read_csv_columns
+    from bwim.io import increasing_column, numbered_columns, read_csv_columns
 
     path = Path(path)
     cols = read_csv_columns(path, what="influence-line file")
@@ -213,7 +213,7 @@ _BEAM_CACHE: dict = {}
 
 def _beam_lines(params, sensor_positions) -> InfluenceLines:
     """FE influence lines, cached on the (frozen) bridge parameters and the sensors."""
-    from .bridge import Beam
+    from bwim.model.bridge import Beam
 
     key = (params, tuple(sensor_positions))
     il = _BEAM_CACHE.get(key)

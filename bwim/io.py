@@ -19,7 +19,7 @@ import re
 
 import numpy as np
 
-from .record import Record
+from bwim.record import Record
 
 
 def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:

@@ -23,10 +23,10 @@ import tomllib
 
 import numpy as np
 
-from .bridge import BridgeParameters
-from .vehicle import (Articulation, Axle, HalfCar, MovingForce, RigidBody,
+from bwim.model.bridge import BridgeParameters
+from bwim.model.vehicle import (Articulation, Axle, HalfCar, MovingForce, RigidBody,
                       RigidBodyVehicle)
-from .validation import (check_finite, check_finite_array, check_nonnegative,
+from bwim.validation import (check_finite, check_finite_array, check_nonnegative,
                          check_positive)
 
 
@@ -48,14 +48,14 @@ class RoadSettings:
     seed: int = 1
 
     def __post_init__(self):
-        from .road import ISO8608_CLASSES
+        from bwim.model.road import ISO8608_CLASSES
 
         _check_seed("road.seed", self.seed)
         p = str(self.profile)
         if p.lower() == "smooth":
             return
         if p.upper().startswith("ISO"):
-            # the spelling bwim.road accepts: "ISO-A".."ISO-H" (any case); "ISOA" would pass here
+            # the spelling bwim.model.road accepts: "ISO-A".."ISO-H" (any case); "ISOA" would pass here
             # and fail later in iso8608_road
             key = p.upper().removeprefix("ISO-")
             if key not in ISO8608_CLASSES:
@@ -91,7 +91,7 @@ class SimulationSettings:
     tail : free vibration after the rear axle has left [s].
     modes_resolved : bridge modes the time step must resolve.
     backend : "casadi" (default: the MX graph) or "compiled" (the same graph generated as C,
-        compiled once per structure with the machine's C compiler; see :mod:`bwim.compiled`).
+        compiled once per structure with the machine's C compiler; see :mod:`bwim.model.compiled`).
     """
 
     time_step: float | None = None
@@ -169,7 +169,7 @@ class Passage:
 class Problem:
     """A validated estimation problem (see the module docstring for the file layout).
 
-    ``vehicle`` is a :class:`~bwim.vehicle.HalfCar` when the file gives one; a problem for
+    ``vehicle`` is a :class:`~bwim.model.vehicle.HalfCar` when the file gives one; a problem for
     identification only gives ``axle_spacings`` instead.  ``axle_offsets`` holds the distance of
     each axle behind the front axle in either case.
     """

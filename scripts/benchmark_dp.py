@@ -29,9 +29,9 @@ import numpy as np
 
 import bwim.api as api
 from bwim.estimators import dp as D
-from bwim.metrics import load_error_percent
+from bwim.scoring import load_error_percent
 from bwim.problem import problem_from_dict
-from bwim.statespace import loads_at_samples, model_for_problem, record_stages
+from bwim.model.statespace import loads_at_samples, model_for_problem, record_stages
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -1,14 +1,14 @@
 #!/usr/bin/env python
-"""Benchmark of the forward crossing: the CasADi graph of bwim.interaction against NumPy.
+"""Benchmark of the forward crossing: the CasADi graph of bwim.model.interaction against NumPy.
 
 Times the reference crossing (problems/reference.toml: 1713 Newmark steps of 1 ms, 60 bridge
 DOFs + the 4-DOF half-car) with graph building (and compiling) reported apart from running,
 median of ``--repeats`` runs, against the dense nodal NumPy implementation
-(bwim.interaction_numpy, end to end) in the same process:
+(bwim.model.interaction_numpy, end to end) in the same process:
 
-* the MX graph as built (``CrossingGraph.run``, chunks of ``bwim.interaction.CHUNK_STEPS``) and
+* the MX graph as built (``CrossingGraph.run``, chunks of ``bwim.model.interaction.CHUNK_STEPS``) and
   the same step in other chunk sizes;
-* bwim's compiled backend (bwim.compiled: the chunk generated as C, compiled once into
+* bwim's compiled backend (bwim.model.compiled: the chunk generated as C, compiled once into
   ``$BWIM_CACHE``, called through ctypes): ``graph.compiled().run``, and end to end through
   ``simulate_crossing`` with ``simulation.backend = "compiled"`` next to the default backend.
   Its compile time is measured first with an empty temporary ``BWIM_CACHE`` (code generation +
@@ -58,10 +58,10 @@ import casadi as ca
 import numpy as np
 
 import bwim
-from bwim import interaction
-from bwim.bridge import Beam
-from bwim.compiled import CompiledCrossing, CompiledFunction, c_compiler
-from bwim.interaction_numpy import simulate_crossing_numpy
+from bwim.model import interaction
+from bwim.model.bridge import Beam
+from bwim.model.compiled import CompiledCrossing, CompiledFunction, c_compiler
+from bwim.model.interaction_numpy import simulate_crossing_numpy
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD_DIR = Path(tempfile.mkdtemp(prefix="bwim_benchmark_"))

@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 import bwim  # noqa: E402
 from bwim.calibration import CalibrationRun, calibrate, line_error_percent  # noqa: E402
 from bwim.influence import resolve  # noqa: E402
-from bwim.metrics import weight_error_percent  # noqa: E402
+from bwim.scoring import weight_error_percent  # noqa: E402
 from bwim.problem import problem_from_dict  # noqa: E402
 
 PROBLEMS = ROOT / "problems"

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 import bwim.api as api
-from bwim.metrics import load_error_percent, weight_error_percent
+from bwim.scoring import load_error_percent, weight_error_percent
 from bwim.problem import problem_from_dict
 
 ROOT = Path(__file__).resolve().parent.parent

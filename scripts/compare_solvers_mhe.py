@@ -35,7 +35,7 @@ import bwim.api as api
 from bwim.estimators import dp as D
 from bwim.estimators import mhe as M
 from bwim.problem import problem_from_dict
-from bwim.statespace import model_for_problem, record_stages
+from bwim.model.statespace import model_for_problem, record_stages
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -20,7 +20,7 @@ import numpy as np
 
 import bwim
 from bwim.estimators import static
-from bwim.metrics import weight_error_percent
+from bwim.scoring import weight_error_percent
 
 CONFIGS = [
     ("ipopt", dict(solver="ipopt")),

@@ -22,10 +22,10 @@ import tomllib
 import numpy as np
 
 import bwim
-from bwim.bridge import Beam
+from bwim.model.bridge import Beam
 from bwim.influence import from_beam
 from bwim.io import write_csv
-from bwim.measurement import add_noise
+from bwim.model.measurement import add_noise
 from bwim.problem import problem_from_dict
 
 PROBLEMS = Path(__file__).resolve().parent.parent / "problems"

@@ -6,7 +6,7 @@ README is touched):
 
 * **accuracy**: ``bwim study problems/study_grid.toml`` (3 speeds x 3 roads x 2 noise levels, or
   ``--study FILE``), the mean and standard deviation of each method's gross and axle weight errors
-  (Eq. 3.88) and its COST 323 class (bwim.cost323), from the study's results.csv (rows already
+  (Eq. 3.88) and its COST 323 class (bwim.studies.cost323), from the study's results.csv (rows already
   computed in ``--out`` are reused: a rerun is cheap);
 * **speed**: the output of ``scripts/compare_solvers_static.py`` (Method I, Ipopt against
   sqpmethod), ``scripts/benchmark_dp.py`` (DP and DP+USC against the dense solve) and
@@ -56,9 +56,9 @@ def replace_between_markers(text: str, block: str) -> str:
 
 def accuracy_table(study_file: Path, out: Path) -> str:
     """The accuracy table from a study (run here, resuming into ``out``)."""
-    from bwim import cost323
-    from bwim.study import load_study, read_rows, run_study
-    from bwim.study_report import classes_by_method, criterion_errors
+    from bwim.studies import cost323
+    from bwim.studies.study import load_study, read_rows, run_study
+    from bwim.studies.report import classes_by_method, criterion_errors
 
     study = load_study(study_file)
     run = run_study(study, out, progress=True, report=True)
@@ -67,7 +67,7 @@ def accuracy_table(study_file: Path, out: Path) -> str:
     lines = [f"Study `{study_file.relative_to(ROOT) if study_file.is_relative_to(ROOT) else study_file}`: "
              f"{len(study.scenarios)} scenarios ({', '.join(study.varied)}); errors by Eq. 3.88, "
              f"COST 323 classes for {study.test_conditions} / environment {study.environment} "
-             f"(bwim.cost323). {run.computed} rows computed now, {run.reused} reused.", "",
+             f"(bwim.studies.cost323). {run.computed} rows computed now, {run.reused} reused.", "",
              "| method | gross: mean [%] | gross: std [%] | axles: mean [%] | axles: std [%] | "
              "COST 323 gross | COST 323 single axle | rows ok |",
              "|---|---|---|---|---|---|---|---|"]

@@ -18,7 +18,7 @@ Eq. 3.73, which DP+USC uses for the dynamic part) can extract, seed by seed:
   :func:`bwim.estimators.dp.harmonic_prior_covariance`): what the data allow given the right
   prior.
 
-All loads are compared at the sample times (:func:`bwim.statespace.loads_at_samples`), with the
+All loads are compared at the sample times (:func:`bwim.model.statespace.loads_at_samples`), with the
 10-mode model used by the test.  Measured (seeds 1-6, 5 % noise), mean ratio to the baseline:
 DP+USC gcv 0.936, DP+USC best 0.879, white best 0.871, smooth best 0.784, spectral 0.178.  No
 lambda gives zero-order Tikhonov a clear margin (the best lambda, ~0.03, is known only from the
@@ -36,9 +36,9 @@ import numpy as np
 
 import bwim.api as api
 from bwim.estimators import dp as D
-from bwim.metrics import load_error_percent
+from bwim.scoring import load_error_percent
 from bwim.problem import problem_from_dict
-from bwim.statespace import loads_at_samples, model_for_problem, record_stages
+from bwim.model.statespace import loads_at_samples, model_for_problem, record_stages
 
 ROOT = Path(__file__).resolve().parent.parent
 PROBLEM = ROOT / "problems" / "two_moving_forces.toml"

@@ -1,4 +1,4 @@
-"""Unit tests of bwim.bridge against closed-form beam theory and independent integrals.
+"""Unit tests of bwim.model.bridge against closed-form beam theory and independent integrals.
 
 Truths used here are not computed with the module's own formulas: closed-form Euler-Bernoulli
 results (frequencies, deflections, the influence line of Eq. 3.56), Gauss quadrature of the
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from bwim.bridge import (Beam, BridgeParameters, element_mass_matrix, element_stiffness_matrix,
+from bwim.model.bridge import (Beam, BridgeParameters, element_mass_matrix, element_stiffness_matrix,
                          simply_supported_frequencies)
 
 L, EI, RHOA = 30.0, 1.274916e11, 12000.0

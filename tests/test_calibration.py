@@ -16,12 +16,13 @@ import numpy as np
 import pytest
 
 import bwim
-from bwim import cli, interaction
+from bwim import cli
+from bwim.model import interaction
 from bwim.calibration import (CalibrationRun, calibrate, calibration_grid, hat_matrix,
                               load_runs, second_difference, vibration_columns)
 from bwim.influence import closed_form_values, from_csv, resolve
 from bwim.io import write_csv
-from bwim.metrics import weight_error_percent
+from bwim.scoring import weight_error_percent
 from bwim.problem import problem_from_dict
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
@@ -265,7 +266,7 @@ def test_noise_free_runs_give_the_midspan_line_within_1_percent_of_the_static_li
     assert err[1] < 1.0, err                         # the mid-span sensor (acceptance)
     assert np.all(err < 1.0), err
     assert len(cal.vibration_frequencies) == 1
-    f1 = bwim.bridge.Beam(REF.bridge).natural_frequencies[0]
+    f1 = bwim.model.bridge.Beam(REF.bridge).natural_frequencies[0]
     assert 0.9 * f1 < cal.vibration_frequencies[0] < 1.05 * f1   # the truck's mass lowers it
     for rep in cal.runs:                             # the self-check of the report
         assert abs(rep.weight_errors_percent[-1]) < 0.5

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import bwim
-from bwim.interaction import simulate_crossing
+from bwim.model.interaction import simulate_crossing
 
 REFERENCE = Path(__file__).resolve().parents[1] / "problems" / "reference.toml"
 

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from bwim import cost323
+from bwim.studies import cost323
 
 
 def phi(x):

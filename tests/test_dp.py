@@ -8,13 +8,13 @@ import tomllib
 import numpy as np
 import pytest
 
-from bwim.bridge import BridgeParameters
+from bwim.model.bridge import BridgeParameters
 from bwim.estimate import SolveError
 from bwim.estimators import dp as D
-from bwim.metrics import load_error_percent
+from bwim.scoring import load_error_percent
 from bwim.problem import problem_from_dict
 from bwim.record import Record
-from bwim.statespace import StateSpaceModel, loads_at_samples, model_for_problem, record_stages
+from bwim.model.statespace import StateSpaceModel, loads_at_samples, model_for_problem, record_stages
 
 from factories import geometry_problem
 
@@ -402,7 +402,7 @@ def test_identify_cli_writes_lambda_usc_iterations_and_load_errors(tmp_path):
 
 
 def test_dense_prior_helpers_reject_mismatched_inputs():
-    from bwim.vehicle import MovingForce
+    from bwim.model.vehicle import MovingForce
 
     forces = (MovingForce(offset=0.0, static=1e4, harmonics=((1e3, 5.0, 0.0),)),)
     with pytest.raises(ValueError, match="axle indices"):
@@ -419,7 +419,7 @@ def test_dense_prior_helpers_reject_mismatched_inputs():
 def test_harmonic_prior_covariance_matches_random_phase_draws():
     # f_a(t) = sum_k A_ak sin(w_k t + phi_ak + theta_k), theta_k uniform and shared by the forces:
     # the sample covariance of many draws tends to the closed form
-    from bwim.vehicle import MovingForce
+    from bwim.model.vehicle import MovingForce
 
     forces = (MovingForce(offset=0.0, static=2e4, harmonics=((2e3, 5.0, 0.0), (1e3, 20.0, 0.3))),
               MovingForce(offset=4.0, static=2e4, harmonics=((-2e3, 5.0, 0.0), (1e3, 25.0, 0.0))))

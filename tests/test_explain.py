@@ -11,7 +11,7 @@ import pytest
 
 import bwim
 from bwim import cli, explain
-from bwim.bridge import BridgeParameters
+from bwim.model.bridge import BridgeParameters
 from bwim.estimators import static
 from bwim.influence import closed_form_values
 from bwim.record import Record

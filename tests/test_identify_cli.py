@@ -129,7 +129,7 @@ class _Args:
 
 
 def test_only_given_options_reach_the_estimator():
-    from bwim.identify_cli import estimator_options
+    from bwim.cli.identify import estimator_options
 
     none = _Args(solver=None, influence_lines=None, regularization=None, modes=None, window=None)
     assert estimator_options(none) == {}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from bwim import influence
-from bwim.bridge import Beam, BridgeParameters
+from bwim.model.bridge import Beam, BridgeParameters
 from bwim.influence import InfluenceLines
 
 L = 30.0

@@ -1,4 +1,4 @@
-"""Acceptance tests of the coupled crossing (issue 2): bwim.interaction, bwim.api, bwim.cli.
+"""Acceptance tests of the coupled crossing (issue 2): bwim.model.interaction, bwim.api, bwim.cli.
 
 Truths used here are not computed with the code under test:
 
@@ -9,7 +9,7 @@ Truths used here are not computed with the code under test:
 * the damping ratio given in the problem (logarithmic decrement of the free decay);
 * the static axle loads of the half-car, (m_1 + a_2 m_v) g and (m_2 + a_1 m_v) g (Eq. 3.43),
   and the triangular influence line of Eq. 3.56, both written out here;
-* the dense nodal NumPy implementation (bwim.interaction_numpy, which shares no step code with the
+* the dense nodal NumPy implementation (bwim.model.interaction_numpy, which shares no step code with the
   CasADi graph) and central finite differences for the CasADi derivatives.
 
 Problems are built from the TOML dict of problems/reference.toml, so the tests use the same
@@ -28,13 +28,14 @@ import numpy as np
 import pytest
 
 import bwim
-from bwim import api, interaction
-from bwim.bridge import Beam
+from bwim import api
+from bwim.model import interaction
+from bwim.model.bridge import Beam
 from bwim.cli import main as cli_main
 from bwim.conventions import GRAVITY
-from bwim.interaction_numpy import simulate_crossing_numpy
+from bwim.model.interaction_numpy import simulate_crossing_numpy
 from bwim.problem import load_problem, problem_from_dict
-from bwim.vehicle import HalfCar
+from bwim.model.vehicle import HalfCar
 
 ROOT = Path(__file__).resolve().parents[1]
 REFERENCE = ROOT / "problems" / "reference.toml"

@@ -10,14 +10,14 @@ import pytest
 import scipy.optimize
 
 from bwim import api
-from bwim.bridge import BridgeParameters
+from bwim.model.bridge import BridgeParameters
 from bwim.estimate import SolveError
 from bwim.estimators import dp as D
 from bwim.estimators import mhe as M
-from bwim.metrics import load_error_percent
+from bwim.scoring import load_error_percent
 from bwim.problem import problem_from_dict
 from bwim.record import Record
-from bwim.statespace import model_for_problem, record_stages
+from bwim.model.statespace import model_for_problem, record_stages
 
 from factories import geometry_problem
 

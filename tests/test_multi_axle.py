@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import bwim
-from bwim.interaction import simulate_crossing
+from bwim.model.interaction import simulate_crossing
 from bwim.problem import load_vehicle, problem_from_dict
-from bwim.vehicle import half_car_as_rigid_bodies
+from bwim.model.vehicle import half_car_as_rigid_bodies
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 
@@ -149,7 +149,7 @@ def test_axle_groups_follow_the_spacing_rule():
 
 
 def test_graph_cache_keeps_a_bounded_number_of_structures(monkeypatch):
-    from bwim import interaction
+    from bwim.model import interaction
 
     monkeypatch.setattr(interaction, "CACHE_SIZE", 2)
     interaction._CACHE.clear()

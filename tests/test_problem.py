@@ -10,7 +10,7 @@ import pytest
 
 import bwim
 from bwim.problem import Problem, RoadSettings, load_problem, problem_from_dict
-from bwim.road import read_road_csv
+from bwim.model.road import read_road_csv
 
 REFERENCE = Path(__file__).resolve().parents[1] / "problems" / "reference.toml"
 

@@ -17,7 +17,7 @@ import pytest
 
 from bwim import cli
 from bwim.problem import load_problem, load_vehicle
-from bwim.study import load_study
+from bwim.studies.study import load_study
 
 ROOT = Path(__file__).resolve().parent.parent
 LIBRARY = ROOT / "problems"

@@ -1,11 +1,11 @@
-"""Unit tests of bwim.road: ISO 8608 profiles checked by their estimated spectrum, CSV profiles."""
+"""Unit tests of bwim.model.road: ISO 8608 profiles checked by their estimated spectrum, CSV profiles."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.signal
 
-from bwim.road import (DEFAULT_SPACING, RoadProfile, iso8608_psd, iso8608_road, read_road_csv,
+from bwim.model.road import (DEFAULT_SPACING, RoadProfile, iso8608_psd, iso8608_road, read_road_csv,
                        smooth_road)
 
 # ISO 8608 class values G_d(n0), n0 = 0.1 cycle/m, in 1e-6 m^3 (ERRATA.md)

@@ -1,12 +1,12 @@
-"""The discrete state-space bridge model (bwim.statespace, Eqs. 3.60-3.71, 3.75)."""
+"""The discrete state-space bridge model (bwim.model.statespace, Eqs. 3.60-3.71, 3.75)."""
 import math
 
 import numpy as np
 import pytest
 import scipy.linalg
 
-from bwim.bridge import Beam, BridgeParameters
-from bwim.statespace import StateSpaceModel, loads_at_samples, zoh_discretise
+from bwim.model.bridge import Beam, BridgeParameters
+from bwim.model.statespace import StateSpaceModel, loads_at_samples, zoh_discretise
 
 PARAMS = BridgeParameters(span=30.0, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
                           damping_ratio=0.02, elements=10)

@@ -16,7 +16,7 @@ from bwim import SolveError
 from bwim.estimators import static
 from bwim.estimators.static import identify_static
 from bwim.influence import closed_form_values
-from bwim.metrics import weight_error_percent
+from bwim.scoring import weight_error_percent
 from bwim.record import Record
 
 PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
@@ -227,7 +227,7 @@ def test_reference_crossing_gross_within_1_percent_axles_within_2_percent(refere
 
 
 def test_noisy_reference_mean_gross_error_below_1_percent_over_20_seeds(reference_record):
-    from bwim.measurement import add_noise
+    from bwim.model.measurement import add_noise
 
     truth = reference_record.static_axle_loads
     errors = []

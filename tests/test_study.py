@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bwim import cli, cost323, study
-from bwim.study_report import criterion_errors
+from bwim import cli
+from bwim.studies import cost323
+from bwim.studies import study
+from bwim.studies.report import criterion_errors
 
 ROOT = Path(__file__).resolve().parent.parent
 REFERENCE = ROOT / "problems" / "reference.toml"

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from bwim.bridge import Beam, BridgeParameters
+from bwim.model.bridge import Beam, BridgeParameters
 
 L, EI, RHO_A = 30.0, 1.274916e11, 12000.0
 

@@ -1,4 +1,4 @@
-"""Unit tests of the 4-DOF half-car (bwim.vehicle.HalfCar) against independent derivations.
+"""Unit tests of the 4-DOF half-car (bwim.model.vehicle.HalfCar) against independent derivations.
 
 The stiffness and damping matrices are checked against (a) the Hessian of the springs' potential
 energy (and the dampers' Rayleigh dissipation function), built with CasADi in this file, and (b)
@@ -12,7 +12,7 @@ import pytest
 import scipy.linalg
 
 from bwim.conventions import GRAVITY
-from bwim.vehicle import HalfCar
+from bwim.model.vehicle import HalfCar
 
 REFERENCE = dict(
     body_mass=17735.0, pitch_inertia=1.47e5, axle_masses=(1500.0, 1500.0), axle_spacing=4.26,

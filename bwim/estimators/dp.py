@@ -1,7 +1,7 @@
 """Method II: time-varying axle loads by dynamic programming, with the updated static component.
 
 Chapter section 3.4.2, Eqs. 3.72-3.88 and Figure 3.7.  The discrete bridge model and the time
-indexing are those of :mod:`bwim.statespace`: ``X_{j+1} = F X_j + G_j P_j``,
+indexing are those of :mod:`bwim.model.statespace`: ``X_{j+1} = F X_j + G_j P_j``,
 ``Z_hat_j = Q X_j + D_j P_j``, ``P_j`` the loads held over ``[t_j, t_{j+1})`` (the loads *of
 sample j*), ``X_0`` given (the bridge at rest by default).
 
@@ -10,7 +10,7 @@ sample j*), ``X_0`` given (the bridge at rest by default).
     E(P) = sum_j ||Z_j - Q X_j - D_j P_j||^2 + rho ||P_j - Pref_j||^2,   rho = lambda k g^2
 
 over the loads of the axles on the span only (inactive loads are not unknowns; they are NaN in
-the result).  ``lambda`` is dimensionless (see :meth:`bwim.statespace.StateSpaceModel.load_penalty`:
+the result).  ``lambda`` is dimensionless (see :meth:`bwim.model.statespace.StateSpaceModel.load_penalty`:
 ``g`` [m] is the RMS peak of the sensors' influence lines, ``k`` the number of sensors); ``Pref``
 is zero for plain Tikhonov (Eq. 3.73) and the static component inside USC.
 
@@ -52,10 +52,10 @@ import numpy as np
 import scipy.linalg
 from scipy.interpolate import CubicSpline
 
-from ..estimate import Estimate, SolveError
-from ..statespace import Stages, StateSpaceModel, loads_at_samples
-from ..threads import single_threaded
-from .method_two import (DEFAULT_LAMBDA_GRID, MethodTwoSettings, identification_extra,
+from bwim.estimate import Estimate, SolveError
+from bwim.model.statespace import Stages, StateSpaceModel, loads_at_samples
+from bwim.threads import single_threaded
+from bwim.estimators.method_two import (DEFAULT_LAMBDA_GRID, MethodTwoSettings, identification_extra,
                          method_two_settings, record_model)
 
 
@@ -567,7 +567,7 @@ def gaussian_prior_loads(Phi, moments, noise_variance, prior_covariance, static_
 def harmonic_prior_covariance(forces, times, axle) -> np.ndarray:
     """Covariance [N^2] of prescribed forces' harmonic parts, for :func:`gaussian_prior_loads`.
 
-    ``forces``: :class:`bwim.vehicle.MovingForce` (their ``harmonics``: amplitude A [N],
+    ``forces``: :class:`bwim.model.vehicle.MovingForce` (their ``harmonics``: amplitude A [N],
     frequency f [Hz], phase phi [rad]); ``times`` [s] and ``axle`` (index into ``forces``) of
     each unknown.  Each frequency gets a random phase shared by all forces (their phase
     *differences* kept), so ``Cov(f_a(t), f_b(s)) = sum_f A_af A_bf / 2 cos(2 pi f (t - s) +
@@ -666,7 +666,7 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
     Returns
     -------
     Estimate
-        ``loads`` (N, a) [N] at the record's sample times (:func:`bwim.statespace.loads_at_samples`
+        ``loads`` (N, a) [N] at the record's sample times (:func:`bwim.model.statespace.loads_at_samples`
         of the interval loads P_j; NaN while axle i is off the span), ``axle_weights`` by
         Eq. 3.87 of the P_j, ``fitted_moments``, and ``info`` with ``lambda``,
         ``lambda_selection``, ``rho_m2``, ``usc_iterations``, ``usc_delta``, ``modes``, ...

@@ -2,7 +2,7 @@
 
 :func:`bwim.estimators.dp.identify_dp` and :func:`bwim.estimators.mhe.identify_mhe` read the same
 keys of ``[identification]`` (a keyword argument overrides the problem's value) and build the
-same discrete model over a record (:mod:`bwim.statespace`); both are here once, so the two
+same discrete model over a record (:mod:`bwim.model.statespace`); both are here once, so the two
 estimators cannot drift apart in what a setting means.
 
 Settings (all validated before anything is built or solved):
@@ -12,7 +12,7 @@ Settings (all validated before anything is built or solved):
 * ``modes``: 0 for all FE DOFs, m for the first m modes;
 * ``static_correction``: modal model, static flexibility of the discarded modes in D_j;
 * ``load_position``: "midpoint" (default) or "start", where the load held over
-  [t_j, t_{j+1}) acts (:func:`bwim.statespace.record_stages`);
+  [t_j, t_{j+1}) acts (:func:`bwim.model.statespace.record_stages`);
 * ``coordinates``: "modal" (default) or "nodal" for ``modes = 0``.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from ..statespace import (LOAD_POSITIONS, Stages, StateSpaceModel, model_for_problem, record_stages,
+from bwim.model.statespace import (LOAD_POSITIONS, Stages, StateSpaceModel, model_for_problem, record_stages,
                           uniform_record)
 
 DEFAULT_LAMBDA_GRID = np.logspace(-6, 2, 25)
@@ -148,7 +148,7 @@ class RecordModel:
 
 
 def record_model(problem, record, settings: MethodTwoSettings, samples=None) -> RecordModel:
-    """Check the record (:func:`bwim.statespace.uniform_record`, or its result given as
+    """Check the record (:func:`bwim.model.statespace.uniform_record`, or its result given as
     ``samples``), build (or reuse) the model and its stages; a ValueError if an axle never
     reaches the span within the record."""
     t, z, h = uniform_record(problem, record) if samples is None else samples

@@ -1,7 +1,7 @@
 """Method II as moving-horizon estimation (MHE): time-varying axle loads from a stream.
 
 Chapter section 3.4.2 (Eqs. 3.60-3.88) with the discrete model and time indexing of
-:mod:`bwim.statespace`: ``X_{j+1} = F X_j + G_j P_j``, ``Z_hat_j = Q X_j + D_j P_j`` (moments
+:mod:`bwim.model.statespace`: ``X_{j+1} = F X_j + G_j P_j``, ``Z_hat_j = Q X_j + D_j P_j`` (moments
 [N m], loads [N], the model's scaled state), ``P_j`` the loads of sample j, the bridge at rest at
 the first sample.  DP+USC (:mod:`bwim.estimators.dp`) needs the whole record; the MHE answers as
 the samples arrive, can bound the loads, and keeps up with the sampling rate.
@@ -15,7 +15,7 @@ the samples arrive, can bound the loads, and keeps up with the sampling rate.
     s.t.  X_s = xhat_s + Psi_s c + L_s e,   X_{j+1} = F X_j + G_j P_j,
           lower <= P_j[i] <= upper for the axles on the span (optional bounds)
 
-with ``rho = lambda k g^2`` (:meth:`~bwim.statespace.StateSpaceModel.load_penalty`: the same
+with ``rho = lambda k g^2`` (:meth:`~bwim.model.statespace.StateSpaceModel.load_penalty`: the same
 dimensionless lambda as DP), ``m_j[i] = 1`` while axle i is on the span (its load is an unknown;
 inactive loads have no effect on the moments and come out zero), ``r_j[i] = 1`` when axle i is on
 the span at j and j-1.
@@ -104,12 +104,12 @@ import time
 import numpy as np
 import scipy.linalg
 
-from ..estimate import Estimate, SolveError
-from ..statespace import Stages, loads_at_samples, uniform_record
-from ..threads import single_threaded_blas
-from .dp import axle_means, select_lambda
-from .method_two import check_bool, identification_extra, method_two_settings, record_model
-from .options import freeze_options, merge_options
+from bwim.estimate import Estimate, SolveError
+from bwim.model.statespace import Stages, loads_at_samples, uniform_record
+from bwim.threads import single_threaded_blas
+from bwim.estimators.dp import axle_means, select_lambda
+from bwim.estimators.method_two import check_bool, identification_extra, method_two_settings, record_model
+from bwim.estimators.options import freeze_options, merge_options
 
 SUPPORTED_SOLVERS = ("hpipm", "osqp", "qpoases", "ipopt")
 """Solvers whose window solutions agree with a dense least-squares solve to 1e-6 (tested)."""
@@ -531,7 +531,7 @@ class WindowQP:
     def pack(self, F_values, Q, z, G, D, active, xhat, L, rho, Psi=None, A=None, b=None,
              mu=None, rate_mask=None, p_prev=None, out=None) -> np.ndarray:
         """The parameter vector for one window (internal units; shapes as the class doc, with
-        z (W, k), G (W, n, a), D (W, k, a), active (W, a) as :class:`~bwim.statespace.Stages`)."""
+        z (W, k), G (W, n, a), D (W, k, a), active (W, a) as :class:`~bwim.model.statespace.Stages`)."""
         lay = self.layout
         vec = np.empty(lay.size) if out is None else out
         lo, hi, _ = lay.blocks["F"]
@@ -818,7 +818,7 @@ class MHEResult:
 
 
 class MovingHorizonEstimator:
-    """Moving-horizon Method II on one record's :class:`~bwim.statespace.Stages`.
+    """Moving-horizon Method II on one record's :class:`~bwim.model.statespace.Stages`.
 
     Parameters
     ----------

@@ -35,9 +35,9 @@ import time
 
 import numpy as np
 
-from ..estimate import Estimate, SolveError
-from ..validation import check_finite_array
-from .options import freeze_options, merge_options
+from bwim.estimate import Estimate, SolveError
+from bwim.validation import check_finite_array
+from bwim.estimators.options import freeze_options, merge_options
 
 SOLVERS = ("ipopt", "sqpmethod")
 
@@ -143,7 +143,7 @@ def prepare(problem, record, influence_lines=None, weights=None, bounds=None) ->
 
     ``influence_lines``: see :func:`bwim.influence.resolve` (default: from the FE beam).
     """
-    from .. import influence
+    from bwim import influence
 
     t = check_finite_array("record.t", record.t)
     z = check_finite_array("record.measured_moments", record.measured_moments)

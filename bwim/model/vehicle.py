@@ -4,7 +4,7 @@ The half-car has DOFs ``Y = [y_v, theta_v, y_1, y_2]`` (body bounce, body pitch,
 axle hop; signs in :mod:`bwim.conventions`).  Its equations of motion (Eqs. 3.1-3.11, with the
 corrections of ERRATA.md) are ``M_v Y'' + C_v Y' + K_v Y = P_v`` where ``C_v`` and ``K_v`` hold
 the suspension only; the tyres, which connect axle DOF ``y_i`` to the road under axle ``i``, are
-added by :mod:`bwim.interaction`.
+added by :mod:`bwim.model.interaction`.
 
 A vehicle model exposes what the interaction needs, whatever its internal layout:
 
@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .conventions import GRAVITY
-from .validation import check_length, check_nonnegative, check_positive
+from bwim.conventions import GRAVITY
+from bwim.validation import check_length, check_nonnegative, check_positive
 
 
 def _pair(name, value):
@@ -235,7 +235,7 @@ class Articulation:
 
 
 def check_finite_number(name, value):
-    from .validation import check_finite
+    from bwim.validation import check_finite
 
     return check_finite(name, value)
 

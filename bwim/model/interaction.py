@@ -35,7 +35,7 @@ the record is differentiable in the bridge and vehicle parameters.  Built once p
 cached (:func:`crossing_function`).
 
 Moment output: ``M_s = Q R + sum_i D_s(x_i) P_i`` (Eq. 3.54 plus the local moment of a load
-inside the sensor's element, :meth:`bwim.bridge.Beam.section_correction`).
+inside the sensor's element, :meth:`bwim.model.bridge.Beam.section_correction`).
 """
 from __future__ import annotations
 
@@ -46,9 +46,9 @@ import time
 import casadi as ca
 import numpy as np
 
-from .bridge import Beam, beam_for
-from .problem import Problem
-from .road import RoadProfile, iso8608_road, read_road_csv, smooth_road
+from bwim.model.bridge import Beam, beam_for
+from bwim.problem import Problem
+from bwim.model.road import RoadProfile, iso8608_road, read_road_csv, smooth_road
 
 NEWMARK_GAMMA = 0.5
 NEWMARK_BETA = 0.25
@@ -462,9 +462,9 @@ class CrossingGraph:
         return f
 
     def compiled(self):
-        """The chunk as compiled C (:mod:`bwim.compiled`), built on first use."""
+        """The chunk as compiled C (:mod:`bwim.model.compiled`), built on first use."""
         if self._compiled is None:
-            from .compiled import CompiledCrossing
+            from bwim.model.compiled import CompiledCrossing
 
             self._compiled = CompiledCrossing(self, CHUNK_STEPS)
         return self._compiled
@@ -599,7 +599,7 @@ def crossing_inputs(problem: Problem, grid: CrossingGrid) -> CrossingInputs:
     xs = axle_positions(problem, grid)
     v = axle_speeds(problem)
     if problem.vehicle is None:
-        from .vehicle import moving_force_values
+        from bwim.model.vehicle import moving_force_values
 
         forces = moving_force_values(problem, grid.times - grid.t0)
         p = np.array([problem.bridge.flexural_rigidity, problem.bridge.mass_per_length])

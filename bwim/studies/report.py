@@ -1,9 +1,9 @@
-"""The Markdown report of a study (:mod:`bwim.study`): error statistics, COST 323 classes, figures.
+"""The Markdown report of a study (:mod:`bwim.studies.study`): error statistics, COST 323 classes, figures.
 
 Criteria (COST 323): *gross weight* (the vehicle's sum), *single axle* (an axle that is a group
 of one, :func:`bwim.axle_groups.axle_groups`), *group of axles* (the sum of a tandem/tridem) and
 *axle of a group*; the errors are those of Eq. 3.88 in the study's rows.  Classes, tolerances and
-the confidence level: :mod:`bwim.cost323`, the one place they are defined.
+the confidence level: :mod:`bwim.studies.cost323`, the one place they are defined.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import cost323
+from bwim.studies import cost323
 
 FIGURES = {"distributions": "errors_distribution.png", "speed": "error_vs_speed.png",
            "roughness": "error_vs_roughness.png", "classes": "cost323_classes.png"}

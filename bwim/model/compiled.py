@@ -1,7 +1,7 @@
 """The crossing chunk as compiled C: CasADi code generation, the machine's C compiler, ctypes.
 
 Opt-in (``[simulation] backend = "compiled"``): for studies of many crossings of one structure.
-The chunk Function of :class:`bwim.interaction.CrossingGraph` (``CHUNK_STEPS`` Newmark steps)
+The chunk Function of :class:`bwim.model.interaction.CrossingGraph` (``CHUNK_STEPS`` Newmark steps)
 is generated as C by ``casadi.CodeGenerator``, compiled once per structure with ``cc -O3`` into
 a shared library kept in a cache folder (named by a hash of the generated code, so a rebuild
 of the same structure costs nothing), and called through ctypes directly on NumPy buffers.
@@ -118,7 +118,7 @@ class CompiledFunction:
 
 
 class CompiledCrossing:
-    """:meth:`bwim.interaction.CrossingGraph.run` through the compiled chunk."""
+    """:meth:`bwim.model.interaction.CrossingGraph.run` through the compiled chunk."""
 
     def __init__(self, graph, chunk_steps: int):
         self.graph = graph

@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 import scipy.interpolate
 
-from .validation import check_finite_array, check_positive
+from bwim.validation import check_finite_array, check_positive
 
 REFERENCE_SPATIAL_FREQUENCY = 0.1
 """n_0 [cycle/m] of ISO 8608 (Eq. 3.41)."""

@@ -25,7 +25,7 @@ import math
 import numpy as np
 import scipy.linalg
 
-from .validation import check_positive, check_finite_array
+from bwim.validation import check_positive, check_finite_array
 
 
 @dataclass(frozen=True)
@@ -167,7 +167,7 @@ class Beam:
         """K_unit with K_b = EI * K_unit (assembled Eq. 3.24, supports applied).
 
         Support springs enter as k / EI, so K_b = EI K_unit holds at the given EI; derivatives
-        with respect to EI (:mod:`bwim.interaction`) then keep the supports' relative fixity
+        with respect to EI (:mod:`bwim.model.interaction`) then keep the supports' relative fixity
         k / EI fixed.
         """
         k = self._assemble(element_stiffness_matrix(self.element_length))

@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .bridge import beam_for
-from .problem import Problem
-from .record import Record
+from bwim.model.bridge import beam_for
+from bwim.problem import Problem
+from bwim.record import Record
 
 
 def add_noise(moments: np.ndarray, level: float, seed: int) -> np.ndarray:
@@ -29,8 +29,8 @@ def add_noise(moments: np.ndarray, level: float, seed: int) -> np.ndarray:
 def static_peak_moments(problem: Problem) -> np.ndarray:
     """Peak of the static moment at each sensor as the static axle loads cross [N m] (the
     denominator of the dynamic amplification), from the FE beam's influence lines."""
-    from .influence import beam_values
-    from .interaction import axle_positions, crossing_grid
+    from bwim.influence import beam_values
+    from bwim.model.interaction import axle_positions, crossing_grid
 
     beam = beam_for(problem.bridge)
     xs = axle_positions(problem, crossing_grid(problem, beam))
@@ -41,7 +41,7 @@ def static_peak_moments(problem: Problem) -> np.ndarray:
 
 
 def measure(problem: Problem, crossing: dict) -> Record:
-    """Turn a crossing (from :func:`bwim.interaction.simulate_crossing`) into a :class:`Record`."""
+    """Turn a crossing (from :func:`bwim.model.interaction.simulate_crossing`) into a :class:`Record`."""
     grid = crossing["grid"]
     idx = np.arange(0, grid.n_steps + 1, grid.substeps)
     moments = crossing["moments"][idx]

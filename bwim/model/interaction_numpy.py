@@ -1,6 +1,6 @@
 """A plain NumPy implementation of the coupled crossing, for checking and benchmarking.
 
-The same equations as :mod:`bwim.interaction` (Eq. 3.50 as corrected in ERRATA.md, Newmark
+The same equations as :mod:`bwim.model.interaction` (Eq. 3.50 as corrected in ERRATA.md, Newmark
 average acceleration), written the direct way: the coupled matrices are assembled in FE nodal
 coordinates at every step and the effective stiffness is solved densely.  It shares no step code
 with the CasADi graph (different coordinates, no Woodbury), so agreement between the two is a
@@ -13,10 +13,10 @@ import time
 import numpy as np
 import scipy.linalg
 
-from .bridge import Beam
-from .interaction import (NEWMARK_GAMMA, axle_speeds, crossing_grid, crossing_inputs,
+from bwim.model.bridge import Beam
+from bwim.model.interaction import (NEWMARK_GAMMA, axle_speeds, crossing_grid, crossing_inputs,
                           newmark_coefficients)
-from .problem import Problem
+from bwim.problem import Problem
 
 
 class _NumericEvent:
@@ -80,7 +80,7 @@ def coupled_matrices(beam: Beam, vehicle, x, speed):
 
 def simulate_crossing_numpy(problem: Problem) -> dict:
     """The crossing of ``problem`` by dense nodal Newmark; same outputs as
-    :func:`bwim.interaction.simulate_crossing` (``R``, ``Y``, ``axle_forces``, ``moments``, ...)."""
+    :func:`bwim.model.interaction.simulate_crossing` (``R``, ``Y``, ``axle_forces``, ``moments``, ...)."""
     beam = Beam(problem.bridge)
     grid = crossing_grid(problem, beam)
     inputs = crossing_inputs(problem, grid)

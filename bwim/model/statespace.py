@@ -4,7 +4,7 @@ The bridge under moving loads (Eq. 3.60, 3.61)::
 
     M_b R'' + C_b R' + K_b R = H_c(x(t)) P(t),     H_c = [H(x_1)^T ... H(x_n)^T]
 
-with ``H(x)`` from :meth:`bwim.bridge.Beam.load_vector` and P positive downward (so the
+with ``H(x)`` from :meth:`bwim.model.bridge.Beam.load_vector` and P positive downward (so the
 chapter's ``-M_b^{-1} H_c`` of Eq. 3.63 becomes ``+M_b^{-1} H_c`` in this project's signs,
 :mod:`bwim.conventions`).  As a first-order system (Eqs. 3.62, 3.63)::
 
@@ -69,8 +69,8 @@ import math
 import numpy as np
 import scipy.linalg
 
-from .bridge import Beam, BridgeParameters
-from .validation import check_finite_array, check_positive
+from bwim.model.bridge import Beam, BridgeParameters
+from bwim.validation import check_finite_array, check_positive
 
 
 @dataclass(frozen=True)

@@ -23,9 +23,9 @@ def _progress_printer(label: str):
 
 
 def _cmd_simulate(args) -> int:
-    from . import api
-    from .io import write_csv
-    from .problem import load_problem
+    from bwim import api
+    from bwim.io import write_csv
+    from bwim.problem import load_problem
 
     problem = load_problem(args.problem)
     out = Path(args.out)
@@ -69,7 +69,7 @@ def _cmd_simulate(args) -> int:
         print("warning: an axle force went negative (the wheel would leave the road); the linear "
               "model reports it unclipped", file=sys.stderr)
     if args.plot:
-        from .plots import plot_record
+        from bwim.plots import plot_record
 
         plot_record(record, out)
     print(f"wrote {out / 'truth.csv'}, {out / 'measurements.csv'}, {out / 'summary.json'} "
@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", action="store_true", help="also write a PNG: calibrated vs model")
     p.set_defaults(func=_cmd_calibrate)
 
-    p = sub.add_parser("study", help="run a grid or a random population of scenarios (bwim.study)")
+    p = sub.add_parser("study", help="run a grid or a random population of scenarios (bwim.studies.study)")
     p.add_argument("study", help="study file (TOML)")
     p.add_argument("--out", default=None, help="output folder (default out/<study name>)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port")
@@ -133,25 +133,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_study(args) -> int:
-    from .study import main as study_main
+    from bwim.studies.study import main as study_main
 
     return study_main(args)
 
 
 def _cmd_explain(args) -> int:
-    from .explain import main as explain_main
+    from bwim.explain import main as explain_main
 
     return explain_main(args)
 
 
 def _cmd_calibrate(args) -> int:
-    from .calibration import run_calibrate
+    from bwim.calibration import run_calibrate
 
     return run_calibrate(args)
 
 
 def _cmd_identify(args) -> int:
-    from .identify_cli import run_identify
+    from bwim.cli.identify import run_identify
 
     return run_identify(args)
 

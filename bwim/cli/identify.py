@@ -105,7 +105,7 @@ def group_report(problem, estimate, true_weights=None) -> dict:
     """Axle groups (tandem, tridem) of the event with their weights [N], whether their single
     axles are separable (Method I: from the estimates' error correlation; unknown otherwise) and,
     with the true weights, the group errors (Eq. 3.88 applied to the group sums)."""
-    from .axle_groups import axle_groups, group_separable, group_weights, vehicle_axles
+    from bwim.axle_groups import axle_groups, group_separable, group_weights, vehicle_axles
 
     groups = axle_groups(problem)
     vehicles = vehicle_axles(problem)
@@ -132,16 +132,16 @@ def _on_times(t_from, values, t_to):
     return np.column_stack([np.interp(t_to, t_from, values[:, j]) for j in range(values.shape[1])])
 
 
-from .axle_groups import SEPARABLE_CORRELATION  # noqa: E402
+from bwim.axle_groups import SEPARABLE_CORRELATION  # noqa: E402
 
 
 def run_identify(args) -> int:
     """Run ``bwim identify`` for parsed ``args`` (see :func:`bwim.cli.build_parser`); returns 0."""
-    from . import api
-    from .io import write_csv
-    from .io import read_measurements, read_truth
-    from .metrics import load_error_percent, weight_error_percent
-    from .problem import load_problem
+    from bwim import api
+    from bwim.io import write_csv
+    from bwim.io import read_measurements, read_truth
+    from bwim.scoring import load_error_percent, weight_error_percent
+    from bwim.problem import load_problem
 
     problem = load_problem(args.problem)
     record = read_measurements(args.measurements, problem)
@@ -186,7 +186,7 @@ def run_identify(args) -> int:
     if getattr(args, "plot", False) and estimate.fitted_moments is not None:
         written.append(_plot_fit(out / "fit.png", t, measured, fitted))
     if getattr(args, "plot", False):
-        from .plots import plot_estimate_extras   # loads vs truth, L-curve / GCV curve
+        from bwim.plots import plot_estimate_extras   # loads vs truth, L-curve / GCV curve
 
         written += plot_estimate_extras(out, estimate, truth)
 

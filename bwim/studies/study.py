@@ -9,7 +9,7 @@ A study file (TOML) names a base problem and says what varies::
     scenarios = 200               # random draws (per grid point when [grid] is given; default 1)
 
     [cost323]                     # optional: the test conditions of the classification
-    test_conditions = "RII"       # r1, r2, RI, RII (bwim.cost323.TEST_CONDITIONS)
+    test_conditions = "RII"       # r1, r2, RI, RII (bwim.studies.cost323.TEST_CONDITIONS)
     environment = "I"             # I, II, III
 
     [[methods]]                   # one table a method; every key but label and method is passed
@@ -48,7 +48,7 @@ forward model's CasADi graph and the estimators' solvers across scenarios of one
 Output in ``--out DIR``: ``results.csv``, one row per (scenario, method) with the drawn values,
 the weight errors (Eq. 3.88, per axle and gross), the group errors, the load errors (Eq. 3.86,
 methods with loads) and timings, written and flushed as each scenario finishes; ``report.md``
-with figures (PNG) and the COST 323 class per method (:mod:`bwim.cost323`).  A rerun with the same
+with figures (PNG) and the COST 323 class per method (:mod:`bwim.studies.cost323`).  A rerun with the same
 ``--out`` computes only the rows missing from ``results.csv`` (a scenario id and a hash of the
 scenario's problem in each row guard against mixing different studies).
 """
@@ -219,7 +219,7 @@ def _digest(data: dict) -> str:
 
 
 def _method_specs(entries) -> tuple[MethodSpec, ...]:
-    from .api import METHODS
+    from bwim.api import METHODS
 
     if not isinstance(entries, list) or not entries:
         raise ValueError("study: give at least one [[methods]] table (method = \"static\", ...)")
@@ -250,9 +250,9 @@ def _method_specs(entries) -> tuple[MethodSpec, ...]:
 
 def study_from_dict(data: dict, source: Path) -> Study:
     """Validate a parsed study file; builds (and so validates) every scenario's problem."""
-    from . import cost323
-    from .problem import problem_from_dict
-    from .axle_groups import axle_groups
+    from bwim.studies import cost323
+    from bwim.problem import problem_from_dict
+    from bwim.axle_groups import axle_groups
 
     data = dict(data)
     s = data.pop("study", None)
@@ -299,7 +299,7 @@ def study_from_dict(data: dict, source: Path) -> Study:
     if data:
         raise ValueError(f"study: unknown section(s) {', '.join(sorted(data))}")
 
-    from .problem import read_toml
+    from bwim.problem import read_toml
 
     base, _ = read_toml(problem_path, "study.problem")
 
@@ -336,7 +336,7 @@ def study_from_dict(data: dict, source: Path) -> Study:
 
 def load_study(path) -> Study:
     """Read and validate a study file; errors name the file and the key."""
-    from .problem import read_toml
+    from bwim.problem import read_toml
 
     data, path = read_toml(path, "study file")
     try:
@@ -362,7 +362,7 @@ def columns(study: Study) -> list[str]:
 
 
 def _roughness(profile: str) -> float:
-    from .road import ISO8608_CLASSES
+    from bwim.model.road import ISO8608_CLASSES
 
     p = str(profile)
     if p.lower() == "smooth":
@@ -415,11 +415,11 @@ def run_scenario(task: dict) -> list[dict]:
 
 
 def _run_scenario(task: dict) -> list[dict]:
-    from . import api
-    from .axle_groups import axle_groups, group_weights
-    from .identify_cli import _on_times
-    from .metrics import load_error_percent, weight_error_percent
-    from .problem import problem_from_dict
+    from bwim import api
+    from bwim.axle_groups import axle_groups, group_weights
+    from bwim.cli.identify import _on_times
+    from bwim.scoring import load_error_percent, weight_error_percent
+    from bwim.problem import problem_from_dict
 
     problem = problem_from_dict(copy.deepcopy(task["data"]), source=Path(task["source"]))
     t0 = time.perf_counter()
@@ -692,7 +692,7 @@ def _run(study, out, client, workers, limit, progress, report) -> StudyRun:
     run = StudyRun(out=out, computed=counts["rows"], reused=reused, wall_time_s=wall,
                    workers=("dask" if client is not None else workers))
     if report:
-        from .study_report import write_report
+        from bwim.studies.report import write_report
 
         ids = {s.id for s in scenarios}
         rows = [r for r in read_rows(path) if r["scenario"] in ids]

@@ -1,0 +1,157 @@
+"""Every bundled problem through ``bwim simulate`` and every applicable ``bwim identify`` method,
+and ``bwim calibrate`` on the bundled runs: record the outputs, or compare them with a record.
+
+A refactoring must leave the numbers alone.  Run once before it and once after::
+
+    python scripts/outputs_unchanged.py record out/outputs_before
+    python scripts/outputs_unchanged.py compare out/outputs_before out/outputs_after
+
+``compare`` runs everything again into the second folder and checks every ``summary.json``,
+``loads.csv``, ``fit.csv``, ``truth.csv``, ``measurements.csv`` and the calibrated line to 1e-10
+relative (entries that are wall times are skipped; keys added after the record are allowed).
+It prints one line per file and exits 1 on any difference.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = ROOT / "problems"
+RTOL = 1e-10
+
+# problem -> (simulate?, measurements file if not simulated, extra identify arguments)
+MEASURED = {
+    "measured_template.toml": ("data/measured_record.csv",
+                               ["--influence-lines", str(PROBLEMS / "data/influence_lines.csv")]),
+    "static_5axle.toml": ("data/five_axle_record.csv", []),
+}
+STATIC_ONLY = {"static_3axle.toml", "static_5axle.toml", "event_two_trucks.toml"}
+SKIP = {"study_grid.toml", "study_population.toml"}
+METHODS = ("static", "dp", "dp-usc", "mhe")
+
+
+def _runs():
+    """(name, argv) of every run, in order."""
+    for path in sorted(PROBLEMS.glob("*.toml")):
+        if path.name in SKIP:
+            continue
+        if path.name in MEASURED:
+            rel, extra = MEASURED[path.name]
+            meas, truth = str(PROBLEMS / rel), None
+        else:
+            yield path.stem, ["simulate", str(path), "--out", "{out}/" + path.stem]
+            meas, truth, extra = "{out}/" + path.stem + "/measurements.csv", "{out}/" + path.stem + "/truth.csv", []
+        methods = ("static",) if path.name in STATIC_ONLY else METHODS
+        for m in methods:
+            argv = ["identify", str(path), "--measurements", meas, "--method", m,
+                    "--out", "{out}/" + f"{path.stem}/{m}"] + extra
+            if truth:
+                argv += ["--truth", truth]
+            if m == "static" and path.name == "measured_template.toml":
+                pass
+            elif path.name == "measured_template.toml":
+                argv = argv[:-2]  # influence lines are Method I's
+            yield f"{path.stem}/{m}", argv
+    cal = PROBLEMS / "calibration"
+    yield "calibration", ["calibrate", str(cal / "partly_fixed.toml"), "--runs", str(cal / "runs.toml"),
+                          "--out", "{out}/calibration/IL.csv"]
+
+
+def run_all(out: Path) -> None:
+    from bwim.cli import main
+
+    for name, argv in _runs():
+        argv = [a.replace("{out}", str(out)) for a in argv]
+        if argv[0] == "calibrate" and Path(argv[-1]).suffix == ".csv":
+            Path(argv[-1]).parent.mkdir(parents=True, exist_ok=True)
+        rc = main(argv)
+        print(f"{name}: exit {rc}", flush=True)
+        if rc != 0:
+            raise SystemExit(f"{name} failed: {' '.join(argv)}")
+
+
+def _is_time_key(key: str) -> bool:
+    return key.endswith("time_s") or key in ("time_s", "build_time_s", "run_time_s", "times_s") \
+        or "wall" in key or key.endswith("_time")
+
+
+def _close(a, b) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool) or a is None or b is None or isinstance(a, str):
+        return a == b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        if math.isnan(a) and math.isnan(b):
+            return True
+        return abs(a - b) <= RTOL * max(abs(a), abs(b), 1e-300) or a == b
+    return False
+
+
+def _diff_json(a, b, path="") -> list[str]:
+    out = []
+    if isinstance(a, dict):
+        if not isinstance(b, dict):
+            return [f"{path}: was a dict"]
+        for k, v in a.items():
+            if _is_time_key(k):
+                continue
+            if k not in b:
+                out.append(f"{path}/{k}: missing")
+            else:
+                out += _diff_json(v, b[k], f"{path}/{k}")
+        return out
+    if isinstance(a, list):
+        if not isinstance(b, list) or len(a) != len(b):
+            return [f"{path}: length {len(a)} -> {len(b) if isinstance(b, list) else type(b)}"]
+        for i, (x, y) in enumerate(zip(a, b)):
+            out += _diff_json(x, y, f"{path}[{i}]")
+        return out
+    if isinstance(a, str) and path.endswith(("problem", "/source")):
+        return []  # paths of the run folder
+    return [] if _close(a, b) else [f"{path}: {a!r} -> {b!r}"]
+
+
+def _diff_csv(a: Path, b: Path) -> list[str]:
+    ra = list(csv.reader(a.open()))
+    rb = list(csv.reader(b.open()))
+    if ra[0] != rb[0]:
+        return [f"header {ra[0]} -> {rb[0]}"]
+    if len(ra) != len(rb):
+        return [f"rows {len(ra)} -> {len(rb)}"]
+    worst = 0.0
+    for x, y in zip(ra[1:], rb[1:]):
+        for u, v in zip(x, y):
+            fu, fv = float(u), float(v)
+            if fu != fv:
+                worst = max(worst, abs(fu - fv) / max(abs(fu), abs(fv)))
+    return [f"max relative difference {worst:.3g}"] if worst > RTOL else []
+
+
+def compare(before: Path, after: Path) -> int:
+    bad = 0
+    files = sorted(p for p in before.rglob("*") if p.suffix in (".json", ".csv"))
+    for p in files:
+        q = after / p.relative_to(before)
+        if not q.exists():
+            msgs = ["missing"]
+        elif p.suffix == ".json":
+            msgs = _diff_json(json.loads(p.read_text()), json.loads(q.read_text()))
+        else:
+            msgs = _diff_csv(p, q)
+        status = "equal" if not msgs else "DIFFERS: " + "; ".join(msgs[:5])
+        bad += bool(msgs)
+        print(f"{p.relative_to(before)}: {status}")
+    print(f"{len(files)} files compared, {bad} differ (rtol {RTOL:g}, wall times skipped)")
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) < 3 or sys.argv[1] not in ("record", "compare"):
+        raise SystemExit(__doc__)
+    if sys.argv[1] == "record":
+        run_all(Path(sys.argv[2]))
+    else:
+        run_all(Path(sys.argv[3]))
+        sys.exit(compare(Path(sys.argv[2]), Path(sys.argv[3])))
