@@ -51,9 +51,7 @@ def _runs():
                     "--out", "{out}/" + f"{path.stem}/{m}"] + extra
             if truth:
                 argv += ["--truth", truth]
-            if m == "static" and path.name == "measured_template.toml":
-                pass
-            elif path.name == "measured_template.toml":
+            if m != "static" and path.name == "measured_template.toml":
                 argv = argv[:-2]  # influence lines are Method I's
             yield f"{path.stem}/{m}", argv
     cal = PROBLEMS / "calibration"
@@ -74,9 +72,12 @@ def run_all(out: Path) -> None:
             raise SystemExit(f"{name} failed: {' '.join(argv)}")
 
 
+PATH_KEYS = ("problem", "source", "measurements", "influence_lines", "runs_file", "truth")
+
+
 def _is_time_key(key: str) -> bool:
-    return key.endswith("time_s") or key in ("time_s", "build_time_s", "run_time_s", "times_s") \
-        or "wall" in key or key.endswith("_time")
+    """Wall times and what is made of them (a real-time factor), which no two runs share."""
+    return "time" in key or "wall" in key
 
 
 def _close(a, b) -> bool:
@@ -108,8 +109,8 @@ def _diff_json(a, b, path="") -> list[str]:
         for i, (x, y) in enumerate(zip(a, b)):
             out += _diff_json(x, y, f"{path}[{i}]")
         return out
-    if isinstance(a, str) and path.endswith(("problem", "/source")):
-        return []  # paths of the run folder
+    if isinstance(a, str) and path.rsplit("/", 1)[-1] in PATH_KEYS:
+        return []  # where the run's files were
     return [] if _close(a, b) else [f"{path}: {a!r} -> {b!r}"]
 
 
