@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bwim.cache import StructureCache
 from bwim.validation import check_finite_array, check_positive
 
 
@@ -208,17 +209,14 @@ def resolve(problem, influence_lines=None) -> InfluenceLines:
     return il
 
 
-_BEAM_CACHE: dict = {}
+LINES_CACHE = StructureCache("fe_influence_lines", maxsize=32)
+"""FE influence lines by (bridge parameters, sensors): small tables, and a study of sensor
+layouts over a few bridges asks for many."""
 
 
 def _beam_lines(params, sensor_positions) -> InfluenceLines:
     """FE influence lines, cached on the (frozen) bridge parameters and the sensors."""
-    from bwim.model.bridge import Beam
+    from bwim.model.bridge import beam_for
 
-    key = (params, tuple(sensor_positions))
-    il = _BEAM_CACHE.get(key)
-    if il is None:
-        if len(_BEAM_CACHE) > 32:
-            _BEAM_CACHE.clear()
-        il = _BEAM_CACHE[key] = from_beam(Beam(params), sensor_positions)
-    return il
+    return LINES_CACHE.get_or_build((params, tuple(sensor_positions)),
+                                    lambda: from_beam(beam_for(params), sensor_positions))

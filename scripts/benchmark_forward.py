@@ -81,7 +81,7 @@ class Setup:
 
     def build_graph(self):
         """A fresh build of the crossing graph (bwim's graph cache emptied first)."""
-        interaction._CACHE.clear()
+        interaction.GRAPH_CACHE.clear()
         t = time.perf_counter()
         graph = interaction.crossing_graph(self.problem, self.grid)
         return graph, time.perf_counter() - t
@@ -92,10 +92,11 @@ class Setup:
 
 
 def with_chunk(graph, chunk):
-    """A copy of ``graph`` that runs its crossing through another chunk Function."""
+    """A copy of ``graph`` that runs its crossing through another chunk Function (``run`` and
+    the compiled runner read ``chunk``; ``crossing_function``, cached by structure, is not used)."""
     other = copy.copy(graph)
     other.chunk = chunk
-    other._crossings, other._compiled = {}, None
+    other._compiled = None
     return other
 
 
@@ -139,12 +140,12 @@ def make_variants(setup: Setup, args):
     # the compiled backend through simulate_crossing: first with an empty BWIM_CACHE, then on a
     # fresh graph with the library in the cache (code generation and a cache hit only)
     os.environ["BWIM_CACHE"] = str(BUILD_DIR / "cache")
-    interaction._CACHE.clear()
+    interaction.GRAPH_CACHE.clear()
     t = time.perf_counter()
     interaction.simulate_crossing(setup.compiled_problem)
     first_call = time.perf_counter() - t
     compile_first = interaction.crossing_graph(problem, setup.grid).compiled().compile_time
-    interaction._CACHE.clear()
+    interaction.GRAPH_CACHE.clear()
     interaction.simulate_crossing(setup.compiled_problem)
     graph = interaction.crossing_graph(problem, setup.grid)   # cached: the variants below share it
     compiled = graph.compiled()

@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     print(head)
     print("-" * len(head))
     for name, opts in CONFIGS:
-        static._SOLVER_CACHE.clear()
+        static.SOLVER_CACHE.clear()
         try:
             est = static.identify_static(problem, record, **opts)
         except bwim.SolveError as exc:

@@ -17,7 +17,7 @@ import pytest
 
 import bwim
 from bwim import cli
-from bwim.model import interaction
+import bwim.cache
 from bwim.calibration import (CalibrationRun, calibrate, calibration_grid, hat_matrix,
                               load_runs, second_difference, vibration_columns)
 from bwim.influence import closed_form_values, from_csv, resolve
@@ -248,14 +248,14 @@ def test_end_ordinates_are_free_only_on_springs_with_rotational_restraint():
 def test_simulation_follows_the_supports_after_another_support_condition():
     pinned = truck_problem("two_axle.toml", 20.0)
     fixed = truck_problem("two_axle.toml", 20.0, rotational=EI / L)
-    interaction._CACHE.clear()
+    bwim.cache.clear()
     try:
         bwim.simulate(pinned)
         after_pinned = bwim.simulate(fixed).moments
-        interaction._CACHE.clear()
+        bwim.cache.clear()
         fresh = bwim.simulate(fixed).moments
     finally:
-        interaction._CACHE.clear()
+        bwim.cache.clear()
     np.testing.assert_allclose(after_pinned, fresh, rtol=1e-9, atol=1e-6 * np.abs(fresh).max())
 
 

@@ -393,14 +393,15 @@ def test_second_simulation_of_same_structure_reuses_the_built_graph(monkeypatch)
             built.append(args[0])
             super().__init__(*args, **kwargs)
 
-    monkeypatch.setattr(interaction, "_CACHE", {})
+    interaction.GRAPH_CACHE.clear()
     monkeypatch.setattr(interaction, "CrossingGraph", CountingGraph)
     first = problem()
     second = problem(vehicle={"speed": 27.0}, road={"profile": "ISO-C", "seed": 7})
     rec1 = api.simulate(first)
-    assert len(built) == 1 and len(interaction._CACHE) == 1
+    assert len(built) == 1 and interaction.GRAPH_CACHE.info().size == 1
     rec2 = api.simulate(second)
-    assert len(built) == 1 and len(interaction._CACHE) == 1     # no second build
+    assert len(built) == 1 and interaction.GRAPH_CACHE.info().size == 1     # no second build
+    assert interaction.GRAPH_CACHE.info().hits == 1
     beam = Beam(first.bridge)
     g1 = interaction.crossing_graph(first, interaction.crossing_grid(first, beam))
     g2 = interaction.crossing_graph(second, interaction.crossing_grid(second, beam))
@@ -408,7 +409,7 @@ def test_second_simulation_of_same_structure_reuses_the_built_graph(monkeypatch)
     assert rec2.n_samples != rec1.n_samples                     # a different record all the same
     # a structural change (sensor positions) does build a new graph
     api.simulate(problem(sensors={"positions": [10.0, 20.0]}))
-    assert len(built) == 2 and len(interaction._CACHE) == 2
+    assert len(built) == 2 and interaction.GRAPH_CACHE.info().size == 2
 
 
 # ----------------------------------------------------------------------------- determinism, noise

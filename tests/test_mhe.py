@@ -350,7 +350,7 @@ def test_the_window_problem_is_built_once_per_structure(monkeypatch):
         original(self, structure)
 
     monkeypatch.setattr(M.WindowQP, "__init__", counting)
-    M._QP_CACHE.clear()
+    M.QP_CACHE.clear()
     kw = dict(method="mhe", regularization=1e-3, window=33, step=3, solver="osqp")
     first = api.identify(prob, rec, **kw)
     second = api.identify(prob, other, **{**kw, "regularization": 0.1})    # data and lambda only

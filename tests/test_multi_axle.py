@@ -151,17 +151,17 @@ def test_axle_groups_follow_the_spacing_rule():
 def test_graph_cache_keeps_a_bounded_number_of_structures(monkeypatch):
     from bwim.model import interaction
 
-    monkeypatch.setattr(interaction, "CACHE_SIZE", 2)
-    interaction._CACHE.clear()
+    monkeypatch.setattr(interaction.GRAPH_CACHE, "maxsize", 2)
+    interaction.GRAPH_CACHE.clear()
     base = bwim.load_problem(PROBLEMS / "reference.toml")
     graphs = []
     for sensors in ((10.0,), (12.0,), (14.0,)):
         p = dataclasses.replace(base, sensor_positions=sensors)
         grid = interaction.crossing_grid(p, interaction.beam_for(p.bridge))
         graphs.append(interaction.crossing_graph(p, grid))
-    assert len(interaction._CACHE) == 2
+    assert interaction.GRAPH_CACHE.info().size == 2
     # the first structure was dropped; the most recent ones are kept and reused
     p = dataclasses.replace(base, sensor_positions=(14.0,))
     grid = interaction.crossing_grid(p, interaction.beam_for(p.bridge))
     assert interaction.crossing_graph(p, grid) is graphs[-1]
-    interaction._CACHE.clear()
+    interaction.GRAPH_CACHE.clear()

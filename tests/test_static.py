@@ -131,7 +131,7 @@ def test_user_influence_line_file_gives_the_weights_of_its_closed_form(tmp_path)
 
 
 def test_one_built_solver_serves_many_records_of_the_same_length():
-    static._SOLVER_CACHE.clear()
+    static.SOLVER_CACHE.clear()
     problem, weights = CASES["2-axle"]
     first = identify_static(problem, synthetic(problem, weights)[0])
     assert first.info["solver_cached"] is False

@@ -104,6 +104,7 @@ import time
 import numpy as np
 import scipy.linalg
 
+from bwim.cache import StructureCache
 from bwim.estimate import Estimate, SolveError
 from bwim.model.statespace import Stages, loads_at_samples, uniform_record
 from bwim.threads import single_threaded_blas
@@ -704,19 +705,14 @@ def _status(solver: str, stats: dict) -> tuple[str, bool]:
     return str(status), success
 
 
-_QP_CACHE: dict = {}
+QP_CACHE = StructureCache("mhe_window_qp", maxsize=16)
+"""Window problems by :class:`WindowStructure`: a study over windows, modes and solvers of a few
+bridges stays within 16; a banded window QP holds a large sparse KKT pattern."""
 
 
 def window_qp(structure: WindowStructure) -> tuple[WindowQP, bool]:
     """The built :class:`WindowQP` for ``structure`` and whether it came from the cache."""
-    qp = _QP_CACHE.get(structure)
-    if qp is not None:
-        return qp, True
-    qp = WindowQP(structure)
-    if len(_QP_CACHE) >= 16:
-        _QP_CACHE.pop(next(iter(_QP_CACHE)))
-    _QP_CACHE[structure] = qp
-    return qp, False
+    return QP_CACHE.lookup(structure, lambda: WindowQP(structure))
 
 
 # ====================================================================== the arrival cost

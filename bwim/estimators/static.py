@@ -35,6 +35,7 @@ import time
 
 import numpy as np
 
+from bwim.cache import StructureCache
 from bwim.estimate import Estimate, SolveError
 from bwim.validation import check_finite_array
 from bwim.estimators.options import freeze_options, merge_options
@@ -171,7 +172,9 @@ def prepare(problem, record, influence_lines=None, weights=None, bounds=None) ->
 
 
 # ---------------------------------------------------------------------------------------- solver
-_SOLVER_CACHE: dict = {}
+SOLVER_CACHE = StructureCache("static_solver", maxsize=16)
+"""Method I solvers by (samples, sensors, axles, solver, options): the record length is in the
+key, so a study of several speeds (record lengths) and solvers of a few vehicles stays within 16."""
 
 
 
@@ -204,10 +207,14 @@ def build_solver(n_samples: int, n_sensors: int, n_axles: int, solver: str = "ip
     opts = solver_options(solver, qpsol, options)
     key = (int(n_samples), int(n_sensors), int(n_axles), solver, qpsol if solver == "sqpmethod" else None,
            freeze_options(opts))
-    hit = _SOLVER_CACHE.get(key)
-    if hit is not None:
-        return hit, 0.0, True
     t0 = time.perf_counter()
+    fn, cached = SOLVER_CACHE.lookup(key, lambda: _build_solver(n_samples, n_sensors, n_axles, solver, opts))
+    return fn, (0.0 if cached else time.perf_counter() - t0), cached
+
+
+def _build_solver(n_samples, n_sensors, n_axles, solver, opts):
+    import casadi as ca
+
     m = n_samples * n_sensors
     n_p = m + m * n_axles + n_sensors**2 + 2
     p = ca.MX.sym("p", n_p)
@@ -219,11 +226,7 @@ def build_solver(n_samples: int, n_sensors: int, n_axles: int, solver: str = "ip
     y = ca.MX.sym("y", n_axles)
     r = ca.reshape(z - ca.mtimes(a, y * s), n_sensors, n_samples)  # column t = Z_t - A(t) N
     f = ca.sum1(ca.sum2(r * ca.mtimes(b, r))) / c
-    fn = ca.nlpsol(f"bwim_static_{solver}", solver, {"x": y, "p": p, "f": f}, opts)
-    if len(_SOLVER_CACHE) > 16:
-        _SOLVER_CACHE.clear()
-    _SOLVER_CACHE[key] = fn
-    return fn, time.perf_counter() - t0, False
+    return ca.nlpsol(f"bwim_static_{solver}", solver, {"x": y, "p": p, "f": f}, opts)
 
 
 def weight_correlation(influence_matrix, weights) -> np.ndarray:

@@ -18,13 +18,13 @@ Signs and units: :mod:`bwim.conventions`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-import functools
 from functools import cached_property
 import math
 
 import numpy as np
 import scipy.linalg
 
+from bwim.cache import StructureCache
 from bwim.validation import check_positive, check_finite_array
 
 
@@ -394,11 +394,15 @@ class Beam:
         return scipy.linalg.solve(self.stiffness_matrix, loads, assume_a="pos")
 
 
-@functools.lru_cache(maxsize=64)
+BEAM_CACHE = StructureCache("beam", maxsize=64)
+"""Assembled beams by parameters: a beam is small (n_dof^2 matrices), and a calibration or a
+study over EI and supports asks for many."""
+
+
 def beam_for(params: BridgeParameters) -> Beam:
     """The :class:`Beam` of ``params``, assembled once (and its modes solved once) per set of
     parameters; parameters are frozen, so the model can be shared."""
-    return Beam(params)
+    return BEAM_CACHE.get_or_build(params, lambda: Beam(params))
 
 
 def simply_supported_frequencies(params: BridgeParameters, modes) -> np.ndarray:

@@ -46,6 +46,7 @@ import time
 import casadi as ca
 import numpy as np
 
+from bwim.cache import StructureCache
 from bwim.model.bridge import Beam, beam_for
 from bwim.problem import Problem
 from bwim.model.road import RoadProfile, iso8608_road, read_road_csv, smooth_road
@@ -210,10 +211,14 @@ class _Structure:
     time_step: float
 
 
-_CACHE: dict = {}
-CACHE_SIZE = 16
-"""Built graphs kept (least recently used dropped first): a study that varies the structure
-(axle spacing, sensors) must not keep one graph per scenario."""
+GRAPH_CACHE = StructureCache("crossing_graph", maxsize=16)
+"""Built graphs by :class:`_Structure` (least recently used dropped first): a study that varies
+the structure (axle spacing, sensors) must not keep one graph per scenario, and a graph holds
+n_dof^2 constants per step."""
+
+CROSSING_CACHE = StructureCache("crossing_function", maxsize=16)
+"""Whole-crossing Functions by (structure, n_steps): one per record length, so a calibration
+over a few runs (speeds) of one structure keeps them all; each is a short chain of chunk calls."""
 
 
 def _event_vehicle(problem: Problem):
@@ -410,7 +415,6 @@ class CrossingGraph:
         # ---- a chunk of CHUNK_STEPS steps (mapaccum); a crossing is a sequence of chunks, so one
         # built graph serves every record length (every speed) of the same structure
         self.chunk = self.step.mapaccum("crossing_chunk", CHUNK_STEPS)
-        self._crossings = {}
         self._compiled = None
         self.build_time = time.perf_counter() - t_build
 
@@ -431,10 +435,13 @@ class CrossingGraph:
         under each axle, elevation r [m] over its rate r' = v dr/dx [m/s] (or the prescribed
         forces [N] over zeros); ``v`` (n_axles,) speeds [m/s].  The outputs have n_steps+1
         columns, t0 first.  Differentiable in ``p = [EI, rhoA, vehicle parameters]``, the tyre
-        parameters' share of the road forcing included.  Cached per ``n_steps``.
+        parameters' share of the road forcing included.  Cached per structure and ``n_steps``
+        (:data:`CROSSING_CACHE`).
         """
-        if n_steps in self._crossings:
-            return self._crossings[n_steps]
+        return CROSSING_CACHE.get_or_build((self.structure, n_steps),
+                                           lambda: self._crossing_function(n_steps))
+
+    def _crossing_function(self, n_steps: int) -> ca.Function:
         n_a = self.n_a
         p = ca.MX.sym("p", self.constants.size1_in(0))
         X = ca.MX.sym("X", n_a, n_steps + 1)
@@ -458,7 +465,6 @@ class CrossingGraph:
                         [ca.horzcat(*states)[:, keep], ca.horzcat(*forces)[:, keep],
                          ca.horzcat(*moments)[:, keep]],
                         ["p", "X", "road", "v"], ["states", "P", "M"])
-        self._crossings[n_steps] = f
         return f
 
     def compiled(self):
@@ -553,13 +559,8 @@ class CrossingGraph:
 def crossing_graph(problem: Problem, grid: CrossingGrid) -> CrossingGraph:
     """The cached :class:`CrossingGraph` for the problem's structure (built on first use)."""
     key = _structure(problem, grid)
-    graph = _CACHE.pop(key, None)      # re-inserted below: the dict's order is recency
-    if graph is None:
-        graph = CrossingGraph(key, beam_for(problem.bridge), _event_vehicle(problem))
-    _CACHE[key] = graph
-    while len(_CACHE) > CACHE_SIZE:
-        _CACHE.pop(next(iter(_CACHE)))
-    return graph
+    return GRAPH_CACHE.get_or_build(
+        key, lambda: CrossingGraph(key, beam_for(problem.bridge), _event_vehicle(problem)))
 
 
 # --------------------------------------------------------------------------- inputs and run
@@ -624,7 +625,7 @@ def simulate_crossing(problem: Problem, progress=None) -> dict:
     beam = beam_for(problem.bridge)
     grid = crossing_grid(problem, beam)
     inputs = crossing_inputs(problem, grid)
-    cached = _structure(problem, grid) in _CACHE
+    cached = _structure(problem, grid) in GRAPH_CACHE
     graph = crossing_graph(problem, grid)
     build_time = 0.0 if cached else graph.build_time
     runner = graph

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import scipy.linalg
 
-from bwim.model.bridge import Beam
+from bwim.model.bridge import Beam, beam_for
 from bwim.model.interaction import (NEWMARK_GAMMA, axle_speeds, crossing_grid, crossing_inputs,
                           newmark_coefficients)
 from bwim.problem import Problem
@@ -81,7 +81,7 @@ def coupled_matrices(beam: Beam, vehicle, x, speed):
 def simulate_crossing_numpy(problem: Problem) -> dict:
     """The crossing of ``problem`` by dense nodal Newmark; same outputs as
     :func:`bwim.model.interaction.simulate_crossing` (``R``, ``Y``, ``axle_forces``, ``moments``, ...)."""
-    beam = Beam(problem.bridge)
+    beam = beam_for(problem.bridge)
     grid = crossing_grid(problem, beam)
     inputs = crossing_inputs(problem, grid)
     veh = None if problem.vehicle is None else _NumericEvent([p.vehicle for p in problem.passages])

@@ -69,7 +69,8 @@ import math
 import numpy as np
 import scipy.linalg
 
-from bwim.model.bridge import Beam, BridgeParameters
+from bwim.cache import StructureCache
+from bwim.model.bridge import Beam, BridgeParameters, beam_for
 from bwim.validation import check_finite_array, check_positive
 
 
@@ -181,7 +182,7 @@ class StateSpaceModel:
     def __init__(self, beam, sensor_positions, sample_interval: float, modes: int = 0,
                  static_correction: bool = True, coordinates: str = "nodal"):
         if isinstance(beam, BridgeParameters):
-            beam = Beam(beam)
+            beam = beam_for(beam)
         if not isinstance(beam, Beam):
             raise ValueError(f"StateSpaceModel: beam must be a Beam or BridgeParameters, got {type(beam).__name__}")
         self.beam = beam
@@ -415,18 +416,16 @@ def model_for_problem(problem, sample_interval: float, modes: int | None = None,
         bridge_key = repr(problem.bridge)
     key = (bridge_key, tuple(problem.sensor_positions), round(float(sample_interval), 15),
            int(modes), bool(static_correction), coordinates)
-    model = _MODEL_CACHE.get(key)
-    if model is None:
-        model = StateSpaceModel(Beam(problem.bridge), problem.sensor_positions, sample_interval,
-                                modes=modes, static_correction=static_correction,
-                                coordinates=coordinates)
-        if len(_MODEL_CACHE) > 16:
-            _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
-        _MODEL_CACHE[key] = model
-    return model
+    # an unhashable bridge cannot key the beam cache either: its beam is assembled afresh
+    beam = beam_for(problem.bridge) if bridge_key is problem.bridge else Beam(problem.bridge)
+    return MODEL_CACHE.get_or_build(key, lambda: StateSpaceModel(
+        beam, problem.sensor_positions, sample_interval, modes=modes,
+        static_correction=static_correction, coordinates=coordinates))
 
 
-_MODEL_CACHE: dict = {}
+MODEL_CACHE = StructureCache("statespace_model", maxsize=16)
+"""State-space models by (bridge, sensors, h, modes, options): a study over modes or sampling
+rates of a few bridges stays within 16, and a model holds dense n_states^2 matrices."""
 
 
 LOAD_POSITIONS = ("midpoint", "start")
