@@ -213,6 +213,7 @@ def build_solver(n_samples: int, n_sensors: int, n_axles: int, solver: str = "ip
 
 
 def _build_solver(n_samples, n_sensors, n_axles, solver, opts):
+    """The nlpsol of :func:`build_solver` (uncached)."""
     import casadi as ca
 
     m = n_samples * n_sensors
