@@ -119,6 +119,26 @@ def element_stiffness_matrix(length: float) -> np.ndarray:
     ])
 
 
+def element_shapes(xi, length: float):
+    """The Hermite shape functions N1..N4 of an element (Eq. 3.17) and their slopes d/dx.
+
+    ``xi`` is the local coordinate in [0, 1] (x = x_left + xi l), ``length`` the element length
+    l [m].  Arithmetic only: ``xi`` may be a float, a NumPy array or a CasADi expression.
+
+    Returns
+    -------
+    ((N1, N2, N3, N4), (dN1, dN2, dN3, dN4))
+        Translation and rotation shapes of the left and the right node [-, m, -, m] and their
+        slopes [1/m, -, 1/m, -].
+    """
+    l = length
+    shape = (1 - 3 * xi**2 + 2 * xi**3, l * xi * (1 - xi)**2,
+             3 * xi**2 - 2 * xi**3, l * xi**2 * (xi - 1))
+    slope = (6 * xi * (xi - 1) / l, (1 - xi) * (1 - 3 * xi),
+             6 * xi * (1 - xi) / l, xi * (3 * xi - 2))
+    return shape, slope
+
+
 def _modal_damping_ratios(ratio, n_modes: int) -> np.ndarray:
     ratios = np.atleast_1d(np.asarray(ratio, dtype=float))
     out = np.full(n_modes, ratios[-1])
@@ -255,24 +275,19 @@ class Beam:
         return self.unit_mode_shapes / math.sqrt(self.params.mass_per_length)
 
     # ------------------------------------------------------------------ load shape H(x)
-    def _node_shapes(self, x, xp):
+    def _node_shapes(self, x):
         """Hermite shape functions of every node for a load at x (Eqs. 3.36, 3.37).
 
-        Written per node: with s = (x - x_node)/l, the translation shape is
-        1 - 3 s^2 + 2|s|^3 and the rotation shape l s (1-|s|)^2 for |s| <= 1 (N1/N3 and N2/N4 of
-        Eq. 3.17 seen from the node), so one vector expression covers every element.
+        Written per node, with s = (x - x_node)/l: the element on either side sees the node as
+        its left end at xi = |s|, by the symmetry N3(xi) = N1(1 - xi), N4(xi) = -N2(1 - xi) of
+        :func:`element_shapes`; the translation shape is even in s, the rotation shape odd, and
+        both are zero for |s| > 1, so one vector expression covers every element.
         """
-        l = self.element_length
-        s = (x - self.node_positions) / l
-        a = xp.fabs(s)
-        near = a <= 1
-        on_span = (x >= 0) * (x <= self.span)
-        w = near * on_span
-        phi = (1 - 3 * s**2 + 2 * a**3) * w
-        psi = l * s * (1 - a) ** 2 * w
-        dphi = (-6 * s + 6 * s * a) / l * w
-        dpsi = (1 - a) * (1 - 3 * a) * w
-        return phi, psi, dphi, dpsi
+        s = (x - self.node_positions) / self.element_length
+        (n1, n2, _, _), (dn1, dn2, _, _) = element_shapes(abs(s), self.element_length)
+        w = (abs(s) <= 1) * ((x >= 0) * (x <= self.span))
+        right, left = s >= 0, s < 0
+        return n1 * w, (n2 * right - n2 * left) * w, (dn1 * right - dn1 * left) * w, dn2 * w
 
     def load_vector(self, x) -> np.ndarray:
         """H(x): equivalent nodal loads of a unit downward force at x (Eqs. 3.35-3.37).
@@ -289,11 +304,7 @@ class Beam:
         xs = np.asarray(x, dtype=float)
         scalar = xs.ndim == 0
         xs = np.atleast_1d(xs)[:, None]
-
-        class _np:
-            fabs = staticmethod(np.abs)
-
-        phi, psi, dphi, dpsi = self._node_shapes(xs, _np)
+        phi, psi, dphi, dpsi = self._node_shapes(xs)
         a, b = (dphi, dpsi) if slope else (phi, psi)
         full = np.empty((xs.shape[0], 2 * (self.elements + 1)))
         full[:, 0::2] = a
@@ -305,7 +316,7 @@ class Beam:
         """H(x) and dH/dx as CasADi column vectors for a symbolic scalar position ``x``."""
         import casadi as ca
 
-        phi, psi, dphi, dpsi = self._node_shapes(x, ca)
+        phi, psi, dphi, dpsi = self._node_shapes(x)
         n_nodes = self.elements + 1
         h = ca.reshape(ca.vertcat(ca.reshape(phi, 1, n_nodes), ca.reshape(psi, 1, n_nodes)), 2 * n_nodes, 1)
         dh = ca.reshape(ca.vertcat(ca.reshape(dphi, 1, n_nodes), ca.reshape(dpsi, 1, n_nodes)), 2 * n_nodes, 1)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
-import math
 import os
 from pathlib import Path
 import shutil
@@ -127,28 +126,21 @@ class CompiledCrossing:
         self.compile_time = self.function.compile_time
 
     def run(self, p, X, W, v, progress=None):
+        from bwim.model.interaction import run_in_chunks
+
         graph, n_chunk = self.graph, self.chunk_steps
-        n_steps = X.shape[1] - 1
         consts = graph.constants(p)
-        s0, p0, m0 = graph.initial(consts, X[:, 0], W[:, 0], v)
+        first = tuple(np.asarray(out) for out in graph.initial(consts, X[:, 0], W[:, 0], v))
         consts = np.ascontiguousarray(np.asarray(consts, dtype=float).ravel())
         speed = np.ascontiguousarray(np.asarray(v, dtype=float).ravel())
-        n_chunks = max(1, math.ceil(n_steps / n_chunk))
-        pad = n_chunks * n_chunk - n_steps
-        XT = np.ascontiguousarray(np.vstack([X.T[1:], np.repeat(X.T[-1:], pad, axis=0)]))
-        WT = np.ascontiguousarray(np.vstack([W.T[1:], np.repeat(W.T[-1:], pad, axis=0)]))
-        n_rows = n_chunks * n_chunk + 1
-        states = np.empty((n_rows, graph.step.size1_out(0)))
-        forces = np.empty((n_rows, graph.step.size1_out(1)))
-        moments = np.empty((n_rows, graph.step.size1_out(2)))
-        states[0], forces[0], moments[0] = (np.asarray(s0).ravel(), np.asarray(p0).ravel(),
-                                            np.asarray(m0).ravel())
-        for c in range(n_chunks):
-            rows = slice(1 + c * n_chunk, 1 + (c + 1) * n_chunk)
-            cols = slice(c * n_chunk, (c + 1) * n_chunk)
-            self.function([np.ascontiguousarray(states[c * n_chunk]), XT[cols], WT[cols], consts,
-                           speed], [states[rows], forces[rows], moments[rows]])
-            if progress is not None:
-                progress(c + 1, n_chunks)
-        keep = slice(0, n_steps + 1)
-        return states[keep].T, forces[keep].T, moments[keep].T
+        sizes = [graph.step.size1_out(i) for i in range(3)]
+
+        def chunk(s, Xc, Wc):
+            # CasADi's column-major (r, n) buffers are NumPy's C-contiguous (n, r)
+            outs = [np.empty((n_chunk, size)) for size in sizes]
+            self.function([np.ascontiguousarray(s, dtype=float).ravel(), np.ascontiguousarray(Xc.T),
+                           np.ascontiguousarray(Wc.T), consts, speed], outs)
+            return tuple(out.T for out in outs)
+
+        return run_in_chunks(chunk, first, np.asarray(X, dtype=float), np.asarray(W, dtype=float),
+                             n_chunk, progress=progress)

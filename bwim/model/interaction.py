@@ -47,7 +47,7 @@ import casadi as ca
 import numpy as np
 
 from bwim.cache import StructureCache
-from bwim.model.bridge import Beam, beam_for
+from bwim.model.bridge import Beam, beam_for, element_shapes
 from bwim.problem import Problem
 from bwim.model.road import RoadProfile, iso8608_road, read_road_csv, smooth_road
 
@@ -70,6 +70,42 @@ def newmark_coefficients(h: float) -> tuple[float, ...]:
     b, g = NEWMARK_BETA, NEWMARK_GAMMA
     return (1.0 / (b * h**2), g / (b * h), 1.0 / (b * h), 1.0 / (2 * b) - 1.0, g / b - 1.0,
             h / 2.0 * (g / b - 2.0))
+
+
+def run_in_chunks(chunk, first, X, W, chunk_steps: int, join=np.hstack, progress=None):
+    """A crossing of ``n_steps = X.shape[1] - 1`` Newmark steps as a sequence of chunks.
+
+    Parameters
+    ----------
+    chunk : callable
+        ``chunk(state, X_c, W_c) -> (states, P, M)``: ``chunk_steps`` steps from ``state`` with
+        the per-step inputs ``X_c``, ``W_c`` (``chunk_steps`` columns); outputs one column a step.
+    first : (state0, P0, M0)
+        The columns at t0.
+    X, W : arrays or CasADi expressions
+        Axle positions and road inputs, ``n_steps + 1`` columns, t0 first.
+    join : callable
+        Joins a list of column blocks (``np.hstack``, or ``lambda b: casadi.horzcat(*b)``).
+    progress : callable, optional
+        ``progress(done, total)`` after each chunk.
+
+    The last chunk is filled up by repeating the last step's inputs, so that one chunk Function
+    serves every record length; the padded steps are computed and dropped.  Returns
+    ``(states, P, M)`` with ``n_steps + 1`` columns.
+    """
+    n_steps = X.shape[1] - 1
+    n_chunks = max(1, math.ceil(n_steps / chunk_steps))
+    parts = [[column] for column in first]
+    state = first[0]
+    for c in range(n_chunks):
+        cols = [min(k, n_steps) for k in range(1 + c * chunk_steps, 1 + (c + 1) * chunk_steps)]
+        outs = chunk(state, X[:, cols], W[:, cols])
+        for part, out in zip(parts, outs):
+            part.append(out)
+        state = outs[0][:, -1]
+        if progress is not None:
+            progress(c + 1, n_chunks)
+    return tuple(join(part)[:, :n_steps + 1] for part in parts)
 
 
 @dataclass(frozen=True)
@@ -337,11 +373,8 @@ class CrossingGraph:
             s = xi / l_e - e
             on = (xi >= 0) * (xi <= beam.span) * inv_s
             rows = ca.reshape(modal_table.get(False, 2 * n_b * e + element_block), n_b, 4)
-            shape = ca.vertcat(1 - 3 * s**2 + 2 * s**3, l_e * s * (1 - s)**2,
-                               3 * s**2 - 2 * s**3, l_e * s**2 * (s - 1))          # Eq. 3.36
-            slope = ca.vertcat(6 * s * (s - 1) / l_e, (1 - s) * (1 - 3 * s),
-                               6 * s * (1 - s) / l_e, s * (3 * s - 2))
-            return ca.mtimes(rows, shape) * on, ca.mtimes(rows, slope) * on
+            shape, slope = element_shapes(s, l_e)                              # Eqs. 3.17, 3.36
+            return ca.mtimes(rows, ca.vertcat(*shape)) * on, ca.mtimes(rows, ca.vertcat(*slope)) * on
 
         def solve_a0(b):
             out = [b[:n_b] * binv]
@@ -418,16 +451,6 @@ class CrossingGraph:
         self._compiled = None
         self.build_time = time.perf_counter() - t_build
 
-    def _padded(self, X, W, n_steps):
-        """Per-step inputs for whole chunks: the last column repeated (the padded steps are
-        computed and dropped)."""
-        n_chunks = max(1, math.ceil(n_steps / CHUNK_STEPS))
-        pad = n_chunks * CHUNK_STEPS - n_steps
-        if pad:
-            X = ca.horzcat(X, ca.repmat(X[:, -1], 1, pad))
-            W = ca.horzcat(W, ca.repmat(W[:, -1], 1, pad))
-        return X, W, n_chunks
-
     def crossing_function(self, n_steps: int) -> ca.Function:
         """The whole crossing as one CasADi Function ``(p, X, road, v) -> (states, P, M)``.
 
@@ -448,24 +471,12 @@ class CrossingGraph:
         W = ca.MX.sym("road", 2 * n_a, n_steps + 1)
         v = ca.MX.sym("v", n_a)
         consts = self.constants(p)
-        s0, p0, m0 = self.initial(consts, X[:, 0], W[:, 0], v)
-        Xp, Wp, n_chunks = self._padded(X[:, 1:], W[:, 1:], n_steps)
         cmat = ca.repmat(consts, 1, CHUNK_STEPS)
-        states, forces, moments = [s0], [p0], [m0]
-        s = s0
-        for c in range(n_chunks):
-            cols = slice(c * CHUNK_STEPS, (c + 1) * CHUNK_STEPS)
-            st, pf, mm = self.chunk(s, Xp[:, cols], Wp[:, cols], cmat, v)
-            states.append(st)
-            forces.append(pf)
-            moments.append(mm)
-            s = st[:, -1]
-        keep = slice(0, n_steps + 1)
-        f = ca.Function("crossing", [p, X, W, v],
-                        [ca.horzcat(*states)[:, keep], ca.horzcat(*forces)[:, keep],
-                         ca.horzcat(*moments)[:, keep]],
-                        ["p", "X", "road", "v"], ["states", "P", "M"])
-        return f
+        outputs = run_in_chunks(lambda s, Xc, Wc: self.chunk(s, Xc, Wc, cmat, v),
+                                self.initial(consts, X[:, 0], W[:, 0], v), X, W, CHUNK_STEPS,
+                                join=lambda blocks: ca.horzcat(*blocks))
+        return ca.Function("crossing", [p, X, W, v], list(outputs),
+                           ["p", "X", "road", "v"], ["states", "P", "M"])
 
     def compiled(self):
         """The chunk as compiled C (:mod:`bwim.model.compiled`), built on first use."""
@@ -478,30 +489,14 @@ class CrossingGraph:
     def run(self, p, X, W, v, progress=None):
         """Evaluate the crossing numerically chunk by chunk (``progress(done, total)`` after
         each); returns NumPy ``(states, P, M)`` with n_steps+1 columns."""
-        n_steps = X.shape[1] - 1
         consts = self.constants(p)
-        s0, p0, m0 = self.initial(consts, X[:, 0], W[:, 0], v)
-        n_chunks = max(1, math.ceil(n_steps / CHUNK_STEPS))
-        pad = n_chunks * CHUNK_STEPS - n_steps
-        Xp = np.hstack([X[:, 1:], np.repeat(X[:, -1:], pad, axis=1)])
-        Wp = np.hstack([W[:, 1:], np.repeat(W[:, -1:], pad, axis=1)])
         cmat = ca.repmat(consts, 1, CHUNK_STEPS)
-        states = np.empty((3 * self.n, n_chunks * CHUNK_STEPS + 1))
-        forces = np.empty((self.n_a, n_chunks * CHUNK_STEPS + 1))
-        moments = np.empty((len(self.structure.sensor_positions), n_chunks * CHUNK_STEPS + 1))
-        states[:, 0], forces[:, 0], moments[:, 0] = (np.asarray(s0).ravel(), np.asarray(p0).ravel(),
-                                                     np.asarray(m0).ravel())
-        s = s0
-        for c in range(n_chunks):
-            cols = slice(c * CHUNK_STEPS, (c + 1) * CHUNK_STEPS)
-            st, pf, mm = self.chunk(s, Xp[:, cols], Wp[:, cols], cmat, v)
-            out = slice(1 + c * CHUNK_STEPS, 1 + (c + 1) * CHUNK_STEPS)
-            states[:, out], forces[:, out], moments[:, out] = np.asarray(st), np.asarray(pf), np.asarray(mm)
-            s = st[:, -1]
-            if progress is not None:
-                progress(c + 1, n_chunks)
-        keep = slice(0, n_steps + 1)
-        return states[:, keep], forces[:, keep], moments[:, keep]
+
+        def chunk(s, Xc, Wc):
+            return tuple(np.asarray(out) for out in self.chunk(s, Xc, Wc, cmat, v))
+
+        first = tuple(np.asarray(out) for out in self.initial(consts, X[:, 0], W[:, 0], v))
+        return run_in_chunks(chunk, first, X, W, CHUNK_STEPS, progress=progress)
 
     @staticmethod
     def _initial_state(c, x0, g0, r0, rd0, v, unpack, vehicle, beam, phi_u, n_b, n_v, n_a,
