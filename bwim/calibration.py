@@ -89,7 +89,7 @@ import scipy.optimize
 
 from bwim.threads import single_threaded
 from bwim.influence import InfluenceLines
-from bwim.validation import check_finite, check_finite_array, check_positive
+from bwim.validation import check_finite, check_finite_array, check_positive, covers_interval
 
 QUANTITIES = ("moment", "strain")
 _LOG_LAMBDA_RANGE = (-10.0, 8.0)
@@ -221,8 +221,7 @@ def _check_run_fits(run: CalibrationRun, span: float, n_sensors: int) -> None:
         raise ValueError(f"{run.name}: {k} measured column(s) but the problem has {n_sensors} "
                          f"sensor(s)")
     t_on, t_off = run.crossing_times(span)
-    slack = float(np.median(np.diff(run.t))) * (1 + 1e-9)
-    if run.t[0] > t_on + slack or run.t[-1] < t_off - slack:
+    if not covers_interval(run.t, t_on, t_off):
         raise ValueError(
             f"{run.name}: the record covers t = {run.t[0]:g}..{run.t[-1]:g} s but the truck "
             f"crosses the {span:g} m span at t = {t_on:g}..{t_off:g} s (front axle at x = 0 to "

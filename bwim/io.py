@@ -20,6 +20,7 @@ import re
 import numpy as np
 
 from bwim.record import Record
+from bwim.validation import covers_interval
 
 
 def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
@@ -124,8 +125,7 @@ def check_covers_crossing(t, problem, label: str) -> None:
     """
     t = np.asarray(t, dtype=float)
     t_on, t_off = problem.time_on_bridge
-    slack = float(np.median(np.diff(t))) * (1 + 1e-9)
-    if t[0] > t_on + slack or t[-1] < t_off - slack:
+    if not covers_interval(t, t_on, t_off):
         raise ValueError(
             f"{label}: the record covers t = {t[0]:g}..{t[-1]:g} s but the crossing lasts "
             f"t = {t_on:g}..{t_off:g} s (front axle at x = 0 to the rear axle leaving the "

@@ -53,3 +53,26 @@ def check_length(name: str, values, n: int) -> np.ndarray:
     if arr.ndim != 1 or arr.size != n:
         raise ValueError(f"{name} must have {n} values, got {arr.size}: {values!r}")
     return arr
+
+
+def check_count(name: str, value, minimum: int = 0) -> int:
+    """``value`` as an int: a whole number (``3`` or ``3.0``, not ``True``) of at least ``minimum``."""
+    try:
+        whole = not isinstance(value, bool) and int(value) == value and value >= minimum
+    except (TypeError, ValueError, OverflowError):
+        whole = False
+    if not whole:
+        kind = "non-negative" if minimum == 0 else "positive" if minimum == 1 else f">= {minimum}"
+        raise ValueError(f"{name} must be a {kind} integer, got {value!r}")
+    return int(value)
+
+
+def covers_interval(t, start: float, end: float) -> bool:
+    """Whether sample times ``t`` [s] (increasing) span ``[start, end]`` [s].
+
+    One sample interval (the median spacing) of slack is allowed at each end: a record sampled
+    every ``dt`` cannot start or end closer to an instant than that.
+    """
+    t = np.asarray(t, dtype=float)
+    slack = float(np.median(np.diff(t))) * (1 + 1e-9)
+    return not (t[0] > start + slack or t[-1] < end - slack)

@@ -71,7 +71,7 @@ import scipy.linalg
 
 from bwim.cache import StructureCache
 from bwim.model.bridge import Beam, BridgeParameters, beam_for
-from bwim.validation import check_finite_array, check_positive
+from bwim.validation import check_count, check_finite_array, check_positive
 
 
 @dataclass(frozen=True)
@@ -187,9 +187,7 @@ class StateSpaceModel:
             raise ValueError(f"StateSpaceModel: beam must be a Beam or BridgeParameters, got {type(beam).__name__}")
         self.beam = beam
         self.h = check_positive("sample_interval", sample_interval)
-        if isinstance(modes, bool) or int(modes) != modes or modes < 0:
-            raise ValueError(f"identification.modes must be a non-negative integer, got {modes!r}")
-        modes = int(modes)
+        modes = check_count("identification.modes", modes)
         if modes > beam.n_dof:
             raise ValueError(f"identification.modes = {modes} exceeds the {beam.n_dof} DOFs of the "
                              f"{beam.elements}-element beam")
