@@ -1,7 +1,8 @@
 """Test-suite set-up: one BLAS thread per process.
 
-bwim's matrices are small (n <= ~200); threaded OpenBLAS buys nothing on them and, on a loaded
-2-core machine, was measured 10-50x slower (calibration tests: 58 s threaded, 1.3 s single).
+bwim's matrices are small (n <= ~200); threaded OpenBLAS buys nothing on them and, on a machine
+whose cores are busy with other processes, its threads wait on each other far longer than the
+products take (the calibration tests most of all).
 Set before NumPy is imported by any test module.
 """
 import os

@@ -61,8 +61,8 @@ from bwim.estimators.method_two import (DEFAULT_LAMBDA_GRID, MethodTwoSettings, 
 
 
 # ====================================================================== the recursion
-# LAPACK directly: H_j is tiny (n_axles square) and scipy.linalg's wrappers cost more than the
-# factorisation; these keep the per-stage overhead to a few microseconds.
+# LAPACK directly: H_j is tiny (n_axles square) and scipy.linalg's wrappers (argument checks,
+# copies) cost more than its factorisation.
 _potrf, _potrs, _trtrs = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dpotrs, scipy.linalg.lapack.dtrtrs
 
 

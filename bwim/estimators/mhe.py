@@ -71,17 +71,18 @@ previous window's solution shifted in time.  Nothing is built inside the window 
   ``[c; P]`` (``a + a W``): the ``Q F^m G_l`` blocks of the moments' response, and the prior as
   the weight ``(I + O L (O L)^T)^-1`` on the window's residuals applied by Woodbury through an
   n x n solve (see :meth:`WindowQP._condensed`).  The default for every solver that takes it:
-  on the 120-state reference model (scripts/compare_solvers_mhe.py, W = 50) a window cost
-  12-16 ms condensed against 134 ms (hpipm) and 210 ms (Ipopt) banded, because the states
-  outnumber the loads 60 to 1 and the banded form's stage factorisations cost O(W n^3).  What
-  remains is CasADi's evaluation of the condensing (dense products at ~1 GFlop/s: 9 ms of the
-  12 at W = 50, 29 of 33 at W = 100); JIT-compiling it did not help (same loops).
+  on the 120-state reference model a condensed window is several times cheaper than a banded
+  one (scripts/compare_solvers_mhe.py measures them), because the states outnumber the loads
+  60 to 1 and the banded form's stage factorisations cost O(W n^3).  Most of what remains is
+  CasADi's evaluation of the condensing (dense products); JIT-compiling it did not help (same
+  loops).
 * ``"banded"``: states as variables with the gap constraints ``F X_j + G_j P_j - X_{j+1}`` in the
   stage order hpipm needs (``[x0 u0 x1 u1 ...]``, the static component and the previous load as
   extra states, a terminal state without control), and for the other solvers the moment
   residuals as variables so that the Hessian is diagonal.  Pays off for small state counts and
-  long windows: with 10 modes (20 states) hpipm's banded window took 3.8 ms at W = 50 (osqp
-  condensed 2.8) and 5.6 ms at W = 100 (osqp condensed 10.3).
+  long windows, where the stage factorisations are cheap and the condensed blocks large: with
+  10 modes (20 states) hpipm's banded window beats osqp's condensed one at W = 100, not at
+  W = 50.
 
 Supported solvers (:data:`SUPPORTED_SOLVERS`, each checked against a dense least-squares (BVLS
 with bounds) solution of the same window to 1e-6 and against each other window after window in
@@ -130,12 +131,11 @@ DEFAULT_FORMULATION = {"hpipm": "banded", "osqp": "condensed", "qpoases": "conde
 
 DEFAULT_SOLVER = "osqp"
 """MHE solver when neither ``solver=`` nor ``identification.mhe_solver`` names one: the fastest
-measured on the 120-state reference record at 200 Hz (scripts/compare_solvers_mhe.py, idle
-machine).  Median time a window (QP data + solve), W = 100 and step 20 (the defaults): osqp
-33 ms (real-time factor 0.35), Ipopt 41 ms (0.43), qpOASES 57 ms (0.56), all condensed; hpipm
-banded 196 ms (1.8), Ipopt banded 600 ms (4.9).  W = 50, step 5: osqp 12 ms (0.57), qpOASES 14,
-Ipopt 16, hpipm 134 ms.  With 10 modes (20 states) the banded hpipm is the fastest at W = 100
-(5.6 ms, 0.07) and osqp at W = 50 (2.8 ms)."""
+on the 120-state reference record at 200 Hz with the default window and step
+(scripts/compare_solvers_mhe.py measures a window's QP data and solve): osqp, ahead of Ipopt and
+qpOASES, all condensed, and of the banded hpipm and Ipopt.  With few states the banded form
+gains (module doc): with 10 modes (20 states) the banded hpipm is the fastest at W = 100 and
+osqp at W = 50."""
 
 HPIPM_INF = 1e3
 """hpipm's stand-in for infinite bounds (internal units; see :func:`tuned_solver_options`)."""
@@ -149,15 +149,15 @@ error (Eq. 3.86) was 21.8, 15.2, 10.8 and 9.5 % with W = 25, 50, 100, 200 sample
 DP+USC's 9.5 %."""
 
 DEFAULT_WINDOW_MAX = 100
-"""Cap of the default window [samples]: a window's cost grows faster than W (full model: 11, 33,
-130 ms at W = 50, 100, 200)."""
+"""Cap of the default window [samples]: a window's cost grows faster than W (the condensed
+window's response blocks ``Q F^m G_l`` grow as W^2)."""
 
 DEFAULT_STEP_FRACTION = 5
 """Without ``step``, a window is solved every W / 5 samples (at least 1): at 200 Hz with the
 default window, every 20 samples (0.1 s), so that an emitted load has seen at least 80 later
-samples.  Measured on the 120-state reference record (scripts/compare_solvers_mhe.py, osqp): a
-window costs ~33 ms at W = 100 and the prior's update ~0.4 ms a sample, a real-time factor of
-about 0.4 at step 20 and 0.7 at step 10 on an idle core."""
+samples.  A record costs one window solve every ``step`` samples and one update of the prior a
+sample, so a smaller step gives each emitted load more later samples at the price of more
+window solves (scripts/compare_solvers_mhe.py measures both)."""
 
 
 # ====================================================================== solver options
@@ -396,8 +396,8 @@ class WindowQP:
         Minimising ``||e||^2 + ||r - O L e||^2`` over e leaves ``r^T S^-1 r`` with
         ``S = I + (O L)(O L)^T``; by Woodbury ``S^-1 = I - O L K^-1 (O L)^T`` with the n x n
         ``K = I + (O L)^T (O L)`` (>= I, so no inverse of the covariance and a well-posed solve),
-        which keeps the cost linear in W k where S would be cubic (measured 3x faster at W = 100
-        on the 120-state model).  ``e = K^-1 (O L)^T (r0 - J v)``.
+        which keeps the cost linear in W k where S would be cubic.
+        ``e = K^-1 (O L)^T (r0 - J v)``.
         """
         import casadi as ca
 
@@ -428,7 +428,8 @@ class WindowQP:
         OL = ca.mtimes(O, L)                                         # (W k, n)
         K = ca.MX.eye(n) + ca.mtimes(OL.T, OL)
         B = ca.mtimes(OL.T, ca.horzcat(J, r0))                       # (n, nv + 1)
-        # K is SPD and >= I; LAPACK's QR measured 3x faster than LU or LDL on such sizes
+        # K is SPD and >= I, so well conditioned: LAPACK's QR, the fastest of CasADi's dense
+        # linear solvers on such sizes (its LU and LDL were slower)
         KB = ca.solve(K, ca.densify(B), "lapackqr")
         H = ca.mtimes(J.T, J) - ca.mtimes(B[:, :nv].T, KB[:, :nv])
         grad = -(ca.mtimes(J.T, r0) - ca.mtimes(B[:, :nv].T, KB[:, nv]))
@@ -1122,10 +1123,9 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         calibration, not part of the streaming cost (its time is ``lambda_selection_time_s``).
     window : int or str
         W, samples in the horizon, or seconds as "0.25 s" (default :data:`DEFAULT_WINDOW_S`,
-        at most :data:`DEFAULT_WINDOW_MAX` samples).  The cost is per sample of the window: at
-        1 kHz the defaults (W = 100, step 20) ran at a real-time factor of 2.1 on the full
-        120-state model (the prior's update alone ~0.4 ms a sample); a truncated model
-        (``modes=10``) or a longer step brings it under 1.
+        at most :data:`DEFAULT_WINDOW_MAX` samples).  The cost grows with the window's samples
+        and the model's states: at high sampling rates on the full model a truncated model
+        (``modes=10``) or a longer step keeps the estimator up with the samples.
     solver : str
         :data:`SUPPORTED_SOLVERS`; default ``identification.mhe_solver`` or :data:`DEFAULT_SOLVER`.
         (``identification.solver`` is Method I's and is not used here.)
