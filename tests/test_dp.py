@@ -195,7 +195,8 @@ def test_lcurve_corner_is_found_at_the_maximum_curvature():
                                 np.argmin(np.abs(t - 0.5)) + 1)
 
 
-def test_gcv_lambda_is_close_to_the_best_lambda_of_the_grid():
+def two_axle_lambda_case():
+    """A two-axle crossing of 160 samples with 2 % noise, its stages and a 15-point lambda grid."""
     bridge = BridgeParameters(20.0, 1.274916e11, 12000.0, 0.02, 8)
     prob = geometry_problem(bridge, SENSORS, [3.0], 15.0)
     h = 0.01
@@ -207,15 +208,43 @@ def test_gcv_lambda_is_close_to_the_best_lambda_of_the_grid():
     z, _ = st.simulate(truth)
     z = z + 0.02 * z.std(axis=0) * np.random.default_rng(3).standard_normal(z.shape)
     rec = Record(t=t, measured_moments=z, sensor_positions=np.array(SENSORS))
+    return prob, rec, model, st, z, truth, np.logspace(-6, 1, 15)
+
+
+def test_gcv_lambda_is_close_to_the_best_lambda_of_the_grid():
+    prob, rec, model, st, z, truth, grid = two_axle_lambda_case()
     truth_on = np.where(st.active, truth, np.nan)
-    grid = np.logspace(-6, 1, 15)
     errs = [load_error_percent(D.identify_dp(prob, rec, usc=True, regularization=lam).loads,
                                truth_on).mean() for lam in grid]
     est = D.identify_dp(prob, rec, usc=True, regularization="gcv", lambda_grid=grid)
     assert est.info["lambda"] in grid and est.info["lambda_selection"] == "gcv"
     assert load_error_percent(est.loads, truth_on).mean() <= 1.5 * min(errs)
+
+
+def test_lcurve_lambda_is_the_corner_of_the_dense_usc_l_curve():
+    # the L-curve computed independently of the DP: the USC fixed point of every lambda from the
+    # dense system (impulse responses, normal equations with the seminorm ||(I - Pi) P||), and
+    # its maximum curvature by finite differences on the grid (not lcurve_corner's splines)
+    prob, rec, model, st, z, truth, grid = two_axle_lambda_case()
+    Phi = impulse_response_matrix(st)
+    dev = np.eye(Phi.shape[1]) - time_average_projection(st.active)
+    res, sol = [], []
+    for lam in grid:
+        p, *_ = dense_tikhonov(Phi, z, model.load_penalty(lam), model.moment_scale, penalty=dev)
+        res.append(np.linalg.norm(z.reshape(-1) - Phi @ p))
+        sol.append(np.linalg.norm(dev @ p))
+    t, x, y = np.log10(grid), np.log10(res), np.log10(sol)
+    x1, y1 = np.gradient(x, t), np.gradient(y, t)
+    x2, y2 = np.gradient(x1, t), np.gradient(y1, t)
+    curvature = (x1 * y2 - x2 * y1) / (x1**2 + y1**2) ** 1.5
+    corner = t[np.argmax(curvature)]
+    assert 0 < np.argmax(curvature) < grid.size - 1          # a corner inside the grid
+
     lc = D.identify_dp(prob, rec, usc=True, regularization="lcurve", lambda_grid=grid)
-    assert grid[0] <= lc.info["lambda"] <= grid[-1]
+    assert lc.info["lambda_selection"] == "lcurve"
+    np.testing.assert_allclose(lc.info["residual_norms_Nm"], res, rtol=1e-8)
+    np.testing.assert_allclose(lc.info["solution_norms_N"], sol, rtol=1e-8)
+    assert abs(math.log10(lc.info["lambda"]) - corner) <= t[1] - t[0]   # within one grid step
 
 
 # ------------------------------------------------------------------ bad input
