@@ -208,9 +208,21 @@ def test_invalid_toml_and_missing_file_raise(tmp_path):
         load_problem(tmp_path / "nope.toml")
 
 
-def test_road_class_spellings_accepted():
-    for spelling in ("ISO-A", "iso-c", "ISO-h", "Smooth", "road.csv", "data/ROAD.CSV"):
-        RoadSettings(profile=spelling)
+def test_road_class_spellings_accepted(tmp_path, reference_dict):
+    # accepted by [road] and by the road the crossing is built on, whatever the case
+    from bwim.model.interaction import road_profile
+
+    (tmp_path / "data").mkdir()
+    for name in ("road.csv", "data/ROAD.CSV"):
+        (tmp_path / name).write_text("x,r\n-100,0\n0,0.001\n100,0\n")
+    expected = {"ISO-A": "ISO-A seed 1", "iso-c": "ISO-C seed 1", "ISO-h": "ISO-H seed 1",
+                "Smooth": "smooth", "road.csv": str(tmp_path / "road.csv"),
+                "data/ROAD.CSV": str(tmp_path / "data/ROAD.CSV")}
+    for spelling, road in expected.items():
+        assert RoadSettings(profile=spelling).profile == spelling
+        problem = problem_from_dict(modified(reference_dict, "road", "profile", spelling),
+                                    source=tmp_path / "problem.toml")
+        assert road_profile(problem, -10.0, 40.0).name == road, spelling
 
 
 # ----------------------------------------------------------------------------- identification only
