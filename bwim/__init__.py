@@ -1,8 +1,12 @@
 """bwim: bridge weigh-in-motion on CasADi.
 
-Data flow: parameters (:mod:`bwim.problem`) -> models (:mod:`bwim.model.bridge`, :mod:`bwim.model.vehicle`,
-:mod:`bwim.model.road`) -> a record (:mod:`bwim.model.interaction`, or measured) -> an estimator
-(:mod:`bwim.estimators`) -> an :class:`~bwim.estimate.Estimate`.
+Data flow: a problem file -> :func:`load_problem` -> :class:`Problem` (bridge, vehicles or forces,
+road, sensors; :mod:`bwim.problem`) -> :func:`simulate` (the coupled crossing,
+:mod:`bwim.model.interaction`, and its measurement) or :func:`read_measurements` -> a
+:class:`Record` -> :func:`identify` (Method I static, Method II DP, DP+USC or MHE;
+:mod:`bwim.estimators`) -> an :class:`Estimate` -> scoring and :func:`classify_cost323`.
+:func:`explain` shows the optimisation problem an estimator builds; :func:`calibrate` turns runs
+of known trucks into influence lines for Method I.
 
 Units are SI throughout; sign conventions are stated once in :mod:`bwim.conventions`.
 """
@@ -11,8 +15,16 @@ from bwim.record import Record
 from bwim.estimate import Estimate, SolveError
 from bwim.api import identify, simulate
 from bwim.io import read_measurements
-from bwim.calibration import CalibrationRun, calibrate
+from bwim.influence import InfluenceLines
+from bwim.influence import closed_form as closed_form_influence_lines
+from bwim.influence import from_beam as fe_influence_lines
+from bwim.influence import from_csv as read_influence_lines
+from bwim.calibration import Calibration, CalibrationRun, calibrate
+from bwim.studies.cost323 import classify as classify_cost323
+from bwim.explain import Explanation, explain
 
 __all__ = ["Problem", "load_problem", "Record", "Estimate", "SolveError", "simulate", "identify",
-           "read_measurements", "calibrate", "CalibrationRun"]
+           "read_measurements", "InfluenceLines", "closed_form_influence_lines",
+           "fe_influence_lines", "read_influence_lines", "calibrate", "Calibration",
+           "CalibrationRun", "classify_cost323", "explain", "Explanation"]
 __version__ = "0.1.0"

@@ -115,6 +115,9 @@ class Explanation:
                 return p
         raise KeyError(name)
 
+    def __str__(self) -> str:
+        return format_text(self)
+
 
 def _fmt_options(opts: dict, indent: str = "    ") -> list[str]:
     out = []
@@ -479,7 +482,8 @@ def explain_mhe(problem, record, how="record", **options) -> Explanation:
 # ====================================================================== entry points
 def explain(problem, record=None, method: str = "static", how: str = "record", **options) -> Explanation:
     """The :class:`Explanation` of ``method`` on ``problem`` (``record`` by default from
-    :func:`record_for`)."""
+    :func:`record_for`): the variables, parameters, objective and constraints the estimator
+    builds, and the solver; ``print()`` it for the text :func:`format_text` gives."""
     if record is None:
         record, how = record_for(problem)
     if method == "static":

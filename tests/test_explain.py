@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import io
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -10,7 +11,8 @@ import numpy as np
 import pytest
 
 import bwim
-from bwim import cli, explain
+from bwim import cli
+explain = importlib.import_module("bwim.explain")   # the module; the name bwim.explain is its function
 from bwim.model.bridge import BridgeParameters
 from bwim.estimators import static
 from bwim.influence import closed_form_values
