@@ -93,21 +93,22 @@ class _Transition:
         """F @ X."""
         if self.blocks is None:
             return self.F @ X
+        return self._blocks_times(self.blocks, X)
+
+    def left_t(self, X):
+        """F^T @ X: the blocks' product with b and c swapped."""
+        if self.blocks is None:
+            return self.F.T @ X
         a, b, c, d = self.blocks
+        return self._blocks_times((a, c, b, d), X)
+
+    def _blocks_times(self, blocks, X):
+        """[[diag a, diag b], [diag c, diag d]] @ X for X (n,) or (n, r)."""
+        a, b, c, d = blocks
         m = self.m
         if X.ndim == 1:
             return np.concatenate([a * X[:m] + b * X[m:], c * X[:m] + d * X[m:]])
         return np.vstack([a[:, None] * X[:m] + b[:, None] * X[m:], c[:, None] * X[:m] + d[:, None] * X[m:]])
-
-    def left_t(self, X):
-        """F^T @ X."""
-        if self.blocks is None:
-            return self.F.T @ X
-        a, b, c, d = self.blocks
-        m = self.m
-        if X.ndim == 1:
-            return np.concatenate([a * X[:m] + c * X[m:], b * X[:m] + d * X[m:]])
-        return np.vstack([a[:, None] * X[:m] + c[:, None] * X[m:], b[:, None] * X[:m] + d[:, None] * X[m:]])
 
     def congruence_t(self, R):
         """F^T R F (R symmetric)."""
