@@ -72,7 +72,7 @@ def run_all(out: Path) -> None:
             raise SystemExit(f"{name} failed: {' '.join(argv)}")
 
 
-PATH_KEYS = ("problem", "source", "measurements", "influence_lines", "runs_file", "truth")
+PATH_KEYS = ("problem", "source", "measurements", "influence_lines", "influence_lines_csv", "runs_file", "truth")
 
 
 def _is_time_key(key: str) -> bool:
