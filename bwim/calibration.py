@@ -178,14 +178,15 @@ class CalibrationRun:
         if len(problem.passages) != 1:
             raise ValueError(f"{name}: a calibration run has one truck, the problem's event has "
                              f"{len(problem.passages)} vehicles")
+        (passage,) = problem.passages
         if axle_weights is None:
             axle_weights = problem.static_axle_loads
             if axle_weights is None:
                 raise ValueError(f"{name}: the problem has no axle weights (geometry only): give "
                                  f"axle_weights")
         return cls(t=record.t, measured=record.measured_moments if measured is None else measured,
-                   axle_weights=axle_weights, axle_offsets=problem.axle_offsets,
-                   speed=problem.speed, entry_time=problem.entry_time, name=name)
+                   axle_weights=axle_weights, axle_offsets=passage.axle_offsets,
+                   speed=passage.speed, entry_time=passage.entry_time, name=name)
 
     @property
     def n_axles(self) -> int:
@@ -763,9 +764,9 @@ def calibrate(problem, runs, grid_spacing: float | None = None, grid=None,
 
 def run_problem(problem, run: CalibrationRun):
     """The problem with ``run``'s truck geometry, speed and entry time (geometry only)."""
-    return replace(problem, speed=run.speed, entry_time=run.entry_time,
-                   axle_offsets=tuple(float(o) for o in run.axle_offsets), vehicle=None,
-                   forces=None, traffic=())
+    from bwim.problem import Passage
+
+    return replace(problem, passages=(Passage(run.speed, run.entry_time, axle_offsets=run.axle_offsets),))
 
 
 def _reweigh(problem, run: CalibrationRun, rep: RunReport, il: InfluenceLines) -> RunReport:

@@ -203,7 +203,7 @@ def record_for(problem, measurements=None):
         from bwim.io import read_measurements
 
         return read_measurements(measurements, problem), f"measurements file {measurements}"
-    if problem.vehicle is not None or problem.forces is not None or problem.traffic:
+    if problem.crosses != "geometry":
         from bwim import api
 
         rec = api.simulate(problem)

@@ -6,6 +6,10 @@ This is the only module that knows the TOML keys.  A problem file has the sectio
 ``[vehicle]``       the half-car (body_mass, ... , speed) or, for identification only,
                     ``axle_spacings`` (gaps from each axle to the next, front first) and ``speed``;
                     ``entry_time`` (default 0): time at which the front axle is at x = 0
+``[[forces]]``      with a ``[vehicle]`` table of speed and entry_time only: prescribed moving
+                    forces in place of the half-car (offset, static, harmonics or values)
+``[[vehicles]]``    in place of ``[vehicle]``: an event of several vehicles, each with speed,
+                    entry_time and a vehicle description (``file`` or inline)
 ``[road]``          profile ("smooth", "ISO-A".."ISO-H" or a CSV path), seed
 ``[sensors]``       positions [m from the left support]
 ``[measurement]``   sampling_rate [Hz], noise_level (Ep), noise_seed
@@ -13,6 +17,8 @@ This is the only module that knows the TOML keys.  A problem file has the sectio
 ``[identification]`` optional estimator settings (see :class:`IdentificationSettings`)
 
 Relative paths in a problem file are taken from the file's folder.  Every error names the key.
+The vehicle tables become :attr:`Problem.passages`, what crosses the bridge, whose kind
+:attr:`Problem.crosses` states: "vehicle", "forces" or "geometry".
 """
 from __future__ import annotations
 
@@ -149,43 +155,124 @@ class IdentificationSettings:
             raise ValueError(f"identification.mhe_solver must be a string, got {self.mhe_solver!r}")
 
 
+PASSAGE_KINDS = ("vehicle", "forces", "geometry")
+"""What a :class:`Passage` is: a vehicle model, prescribed moving forces, or axle geometry only."""
+
+
 @dataclass(frozen=True)
 class Passage:
-    """One vehicle of an event: its model (None for prescribed forces or geometry only), its
-    speed v [m/s], the time its front axle is at x = 0 [s], and its axle offsets [m]."""
+    """One crossing of the bridge: its speed, its entry time, its axles, and what it is.
 
-    vehicle: object
+    Axle i of the passage is at ``x_i(t) = v (t - entry_time) - offset_i`` (the positions of
+    Eq. 3.57).  What crosses is stated by :attr:`kind`: a vehicle model (``vehicle``, simulated
+    with the bridge, Sections 3.2.4-3.2.5), prescribed moving forces (``forces``, one per axle), or,
+    for identification only, the axle geometry alone (neither).
+
+    Parameters
+    ----------
+    speed : v [m/s], positive.
+    entry_time : time at which the front axle is at x = 0 [s].
+    axle_offsets : distance of each axle behind the front axle [m], starting at 0 and increasing.
+        Taken from the vehicle's axles or the forces' offsets when not given (and checked against
+        them when given); required for geometry only.
+    vehicle : the vehicle model, or None.
+    forces : the prescribed forces, one per axle, or None.
+    """
+
     speed: float
-    entry_time: float
-    axle_offsets: tuple[float, ...]
+    entry_time: float = 0.0
+    axle_offsets: tuple[float, ...] | None = None
+    vehicle: HalfCar | RigidBodyVehicle | None = None
+    forces: tuple[MovingForce, ...] | None = None
+
+    def __post_init__(self):
+        check_positive("passage.speed", self.speed)
+        check_finite("passage.entry_time", self.entry_time)
+        object.__setattr__(self, "speed", float(self.speed))
+        object.__setattr__(self, "entry_time", float(self.entry_time))
+        if self.vehicle is not None and self.forces is not None:
+            raise ValueError("passage: give either a vehicle model or prescribed forces, not both")
+        own = None
+        if self.vehicle is not None:
+            if not isinstance(self.vehicle, (HalfCar, RigidBodyVehicle)):
+                raise ValueError(f"passage.vehicle must be a HalfCar or a RigidBodyVehicle, got "
+                                 f"{type(self.vehicle).__name__}")
+            own = self.vehicle.axle_offsets
+        elif self.forces is not None:
+            forces = tuple(self.forces)
+            if not forces or not all(isinstance(f, MovingForce) for f in forces):
+                raise ValueError(f"passage.forces must be a non-empty sequence of MovingForce, got "
+                                 f"{self.forces!r}")
+            object.__setattr__(self, "forces", forces)
+            own = [f.offset for f in forces]
+        if self.axle_offsets is None:
+            if own is None:
+                raise ValueError("passage.axle_offsets: a passage of axle geometry only (no vehicle "
+                                 "model, no forces) needs its axle offsets")
+            offsets = own
+        else:
+            offsets = self.axle_offsets
+        off = check_finite_array("passage.axle_offsets", offsets)
+        if off.ndim != 1 or off.size == 0 or off[0] != 0 or np.any(np.diff(off) <= 0):
+            raise ValueError(f"passage: axle offsets must start at 0 and increase, got {off.tolist()}")
+        if own is not None and not np.array_equal(off, np.asarray(own, dtype=float)):
+            raise ValueError(f"passage.axle_offsets {off.tolist()} differ from the "
+                             f"{self.kind}'s {np.asarray(own, dtype=float).tolist()}")
+        object.__setattr__(self, "axle_offsets", tuple(float(o) for o in off))
+
+    @property
+    def kind(self) -> str:
+        """"vehicle" (a vehicle model), "forces" (prescribed forces) or "geometry" (axles only)."""
+        if self.vehicle is not None:
+            return "vehicle"
+        if self.forces is not None:
+            return "forces"
+        return "geometry"
+
+    @property
+    def n_axles(self) -> int:
+        return len(self.axle_offsets)
+
+    @property
+    def static_axle_loads(self) -> np.ndarray | None:
+        """N_i [N]: the vehicle's (Eq. 3.43, or its static solution), the forces' static values,
+        or None for geometry only."""
+        if self.vehicle is not None:
+            return self.vehicle.static_axle_loads
+        if self.forces is not None:
+            return np.array([f.static for f in self.forces])
+        return None
 
     def axle_positions(self, t) -> np.ndarray:
         """x_i(t) = v (t - entry_time) - offset_i [m], shape (len(t), n_axles)."""
         t = np.asarray(t, dtype=float)
         return self.speed * (t[:, None] - self.entry_time) - np.asarray(self.axle_offsets)[None, :]
 
+    def crossing_duration(self, span: float) -> float:
+        """Time from this passage's front axle at x = 0 to its rear axle at x = ``span`` [s]."""
+        return (span + self.axle_offsets[-1]) / self.speed
+
 
 @dataclass(frozen=True)
 class Problem:
     """A validated estimation problem (see the module docstring for the file layout).
 
-    ``vehicle`` is a :class:`~bwim.model.vehicle.HalfCar` when the file gives one; a problem for
-    identification only gives ``axle_spacings`` instead.  ``axle_offsets`` holds the distance of
-    each axle behind the front axle in either case.
+    What crosses the bridge is ``passages``, front (first to enter) first: one passage for a
+    ``[vehicle]`` table (a half-car, axle spacings only, or, with ``[[forces]]``, the prescribed
+    forces), one per ``[[vehicles]]`` entry.  :attr:`crosses` states once what they are; the
+    axles are numbered across the event, front passage first.
+
+    Rule (checked on construction): every passage is of one kind; prescribed forces cross as
+    one passage (their values are timed from its entry, and the problem file gives one set).
     """
 
     bridge: BridgeParameters
     sensor_positions: tuple[float, ...]
-    speed: float
-    axle_offsets: tuple[float, ...]
-    vehicle: HalfCar | None = None
-    entry_time: float = 0.0
+    passages: tuple[Passage, ...]
     road: RoadSettings = RoadSettings()
     measurement: MeasurementSettings = MeasurementSettings()
     simulation: SimulationSettings = SimulationSettings()
     identification: IdentificationSettings = IdentificationSettings()
-    forces: tuple[MovingForce, ...] | None = None
-    traffic: tuple[Passage, ...] = ()
     source: Path | None = None
 
     def __post_init__(self):
@@ -196,33 +283,32 @@ class Problem:
             if not 0.0 < p < self.bridge.span:
                 raise ValueError(f"sensors.positions: {p} m is outside the span (0, {self.bridge.span}) m")
         object.__setattr__(self, "sensor_positions", tuple(float(p) for p in pos))
-        check_positive("vehicle.speed", self.speed)
-        check_finite("vehicle.entry_time", self.entry_time)
-        off = check_finite_array("vehicle.axle_offsets", self.axle_offsets)
-        if off.size == 0 or off[0] != 0 or np.any(np.diff(off) <= 0):
-            raise ValueError(f"vehicle: axle offsets must start at 0 and increase, got {off.tolist()}")
-        object.__setattr__(self, "axle_offsets", tuple(float(o) for o in off))
+        passages = self.passages
+        if not isinstance(passages, (tuple, list)) or not passages \
+                or not all(isinstance(p, Passage) for p in passages):
+            raise ValueError(f"passages must be a non-empty sequence of Passage, got {passages!r}")
+        object.__setattr__(self, "passages", tuple(passages))
+        kinds = [k for k in PASSAGE_KINDS if any(p.kind == k for p in passages)]
+        if len(kinds) > 1:
+            raise ValueError(f"passages: every passage of an event must be of one kind, got "
+                             f"{' and '.join(kinds)} ({[p.kind for p in passages]})")
+        if kinds == ["forces"] and len(passages) > 1:
+            raise ValueError(f"passages: prescribed forces cross as one passage, got {len(passages)}")
+
+    @property
+    def crosses(self) -> str:
+        """What crosses the bridge, the kind of every passage (:data:`PASSAGE_KINDS`):
+        "vehicle" (vehicle models: the crossing can be simulated), "forces" (prescribed moving
+        forces: it can be simulated) or "geometry" (axles only: identification only)."""
+        return self.passages[0].kind
 
     @property
     def static_axle_loads(self) -> np.ndarray | None:
         """N_i [N] of every axle of the event: the vehicles' (Eq. 3.43, or their static solution)
-        or the prescribed forces' static values."""
-        if self.traffic and all(p.vehicle is not None for p in self.traffic):
-            return np.concatenate([p.vehicle.static_axle_loads for p in self.traffic])
-        if self.vehicle is not None:
-            return self.vehicle.static_axle_loads
-        if self.forces is not None:
-            return np.array([f.static for f in self.forces])
-        return None
-
-    @property
-    def passages(self) -> tuple[Passage, ...]:
-        """Every vehicle of the event, front (first to enter) first.  A single-vehicle problem
-        has one passage made of ``vehicle``, ``speed``, ``entry_time`` and ``axle_offsets``;
-        with ``[[vehicles]]`` those four fields describe the first vehicle only."""
-        if self.traffic:
-            return self.traffic
-        return (Passage(self.vehicle, self.speed, self.entry_time, self.axle_offsets),)
+        or the prescribed forces' static values; None for geometry only."""
+        if self.crosses == "geometry":
+            return None
+        return np.concatenate([p.static_axle_loads for p in self.passages])
 
     def axle_positions(self, t) -> np.ndarray:
         """Positions of every axle of the event at times ``t`` [m], (len(t), n_axles); axles
@@ -232,20 +318,14 @@ class Problem:
     @property
     def n_axles(self) -> int:
         """Axles of the whole event."""
-        return sum(len(p.axle_offsets) for p in self.passages)
+        return sum(p.n_axles for p in self.passages)
 
     @property
     def time_on_bridge(self) -> tuple[float, float]:
         """(first entry of a front axle at x = 0, last exit of a rear axle at x = L) [s]."""
         start = min(p.entry_time for p in self.passages)
-        end = max(p.entry_time + (self.bridge.span + p.axle_offsets[-1]) / p.speed
-                  for p in self.passages)
+        end = max(p.entry_time + p.crossing_duration(self.bridge.span) for p in self.passages)
         return start, end
-
-    @property
-    def crossing_duration(self) -> float:
-        """Time from the front axle at x = 0 to the rear axle at x = L [s]."""
-        return (self.bridge.span + self.axle_offsets[-1]) / self.speed
 
     def resolve_path(self, value: str) -> Path:
         p = Path(value)
@@ -307,42 +387,15 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     )
     _no_leftovers(b, "bridge")
 
-    traffic = ()
     if "vehicles" in data:
         if "vehicle" in data:
             raise ValueError("problem: give either [vehicle] or [[vehicles]], not both")
-        traffic = _vehicles(data.pop("vehicles"), source)
-        first = traffic[0]
-        data["vehicle"] = {"speed": first.speed, "entry_time": first.entry_time}
-    v = _section(data, "vehicle")
-    speed = _take(v, "vehicle", "speed", kind=float)
-    entry_time = _take(v, "vehicle", "entry_time", 0.0, kind=float)
-    vehicle = None
-    forces = None
-    if "forces" in data:
-        forces = _moving_forces(data.pop("forces"), source)
-        offsets = np.array([f.offset for f in forces])
-        if v:
-            raise ValueError("vehicle: with [[forces]] the [vehicle] table takes only speed and "
-                             f"entry_time, got {', '.join(sorted(v))}")
-    elif traffic:
-        vehicle = traffic[0].vehicle
-        offsets = np.asarray(traffic[0].axle_offsets)
-    elif "axle_spacings" in v:
-        spacings = check_finite_array("vehicle.axle_spacings", _take(v, "vehicle", "axle_spacings"))
-        if spacings.ndim != 1 or np.any(spacings <= 0):
-            raise ValueError(f"vehicle.axle_spacings must be positive gaps, got {spacings.tolist()}")
-        offsets = np.concatenate([[0.0], np.cumsum(spacings)])
-        if any(k in v for k in _HALF_CAR_KEYS):
-            raise ValueError("vehicle: give either the half-car parameters or axle_spacings, not both")
+        if "forces" in data:
+            raise ValueError("problem: [[forces]] replace the vehicle model of a [vehicle] table; "
+                             "give either [[vehicles]] or [[forces]], not both")
+        passages = _vehicles(data.pop("vehicles"), source)
     else:
-        kwargs = {}
-        for key in _HALF_CAR_KEYS:
-            default = (0.0, 0.0) if key == "tyre_damping" else ...
-            kwargs[key] = _take(v, "vehicle", key, default)
-        vehicle = HalfCar(**kwargs)
-        offsets = vehicle.axle_offsets
-    _no_leftovers(v, "vehicle")
+        passages = (_vehicle_table(_section(data, "vehicle"), data, source),)
 
     r = _section(data, "road", required=False)
     road = RoadSettings(profile=_take(r, "road", "profile", "smooth"),
@@ -374,10 +427,39 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
         **{k: ident.pop(k) for k in list(ident) if k in known}, extra=ident)
 
     _no_leftovers(data, "problem file top level")
-    return Problem(bridge=bridge, sensor_positions=sensors, speed=speed, axle_offsets=tuple(offsets),
-                   vehicle=vehicle, entry_time=entry_time, road=road, measurement=measurement,
-                   simulation=simulation, identification=identification, forces=forces,
-                   traffic=traffic, source=source)
+    return Problem(bridge=bridge, sensor_positions=sensors, passages=passages, road=road,
+                   measurement=measurement, simulation=simulation, identification=identification,
+                   source=source)
+
+
+def _vehicle_table(v: dict, data: dict, source: Path | None) -> Passage:
+    """The one passage of a ``[vehicle]`` table: ``speed``, ``entry_time`` and the half-car, or
+    ``axle_spacings`` (geometry only), or nothing more when ``[[forces]]`` (taken from ``data``)
+    replace the vehicle."""
+    speed = _take(v, "vehicle", "speed", kind=float)
+    check_positive("vehicle.speed", speed)
+    entry_time = _take(v, "vehicle", "entry_time", 0.0, kind=float)
+    if "forces" in data:
+        forces = _moving_forces(data.pop("forces"), source)
+        if v:
+            raise ValueError("vehicle: with [[forces]] the [vehicle] table takes only speed and "
+                             f"entry_time, got {', '.join(sorted(v))}")
+        return Passage(speed, entry_time, forces=forces)
+    if "axle_spacings" in v:
+        spacings = check_finite_array("vehicle.axle_spacings", _take(v, "vehicle", "axle_spacings"))
+        if spacings.ndim != 1 or np.any(spacings <= 0):
+            raise ValueError(f"vehicle.axle_spacings must be positive gaps, got {spacings.tolist()}")
+        if any(k in v for k in _HALF_CAR_KEYS):
+            raise ValueError("vehicle: give either the half-car parameters or axle_spacings, not both")
+        _no_leftovers(v, "vehicle")
+        return Passage(speed, entry_time, axle_offsets=tuple(np.concatenate([[0.0], np.cumsum(spacings)])))
+    kwargs = {}
+    for key in _HALF_CAR_KEYS:
+        default = (0.0, 0.0) if key == "tyre_damping" else ...
+        kwargs[key] = _take(v, "vehicle", key, default)
+    vehicle = HalfCar(**kwargs)
+    _no_leftovers(v, "vehicle")
+    return Passage(speed, entry_time, vehicle=vehicle)
 
 
 VEHICLE_MODELS = ("half-car", "rigid-bodies")
@@ -455,7 +537,7 @@ def _vehicles(entries, source: Path | None) -> tuple[Passage, ...]:
             vehicle = load_vehicle(path)
         else:
             vehicle = vehicle_from_dict(e, name)
-        out.append(Passage(vehicle, speed, entry_time, tuple(float(o) for o in vehicle.axle_offsets)))
+        out.append(Passage(speed, entry_time, vehicle=vehicle))
     return tuple(out)
 
 
@@ -493,6 +575,9 @@ def _moving_forces(entries, source: Path | None) -> tuple[MovingForce, ...]:
         _no_leftovers(e, name)
         out.append(MovingForce(offset=offset, static=static, harmonics=tuple(harmonics),
                                values_t=values_t, values=values))
+    offsets = [f.offset for f in out]
+    if offsets[0] != 0 or np.any(np.diff(offsets) <= 0):
+        raise ValueError(f"forces: the offsets must start at 0 (forces[0]) and increase, got {offsets}")
     return tuple(out)
 
 

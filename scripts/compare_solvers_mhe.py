@@ -77,7 +77,7 @@ def main(argv=None):
     usc_gcv = api.identify(problem, record, method="dp-usc", regularization=args.lam or "gcv")
     lam = usc_gcv.info["lambda"]
     print(f"record: {args.problem}, {args.rate:g} Hz, {record.t.size} samples ({duration:.3f} s), "
-          f"speed {problem.speed} m/s, road {problem.road.profile}, noise {args.noise:.0%}; "
+          f"speed {problem.passages[0].speed} m/s, road {problem.road.profile}, noise {args.noise:.0%}; "
           f"lambda {lam:.3g} ({'given' if args.lam else 'DP+USC GCV'}, {time.perf_counter() - t0:.1f} s); "
           f"window {args.window} samples ({args.window * h:.3f} s), step {args.step} "
           f"({args.step * h * 1e3:.0f} ms)\n")

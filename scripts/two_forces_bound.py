@@ -89,7 +89,7 @@ def one_seed(noise, seed, modes, grid):
     row["white best"] = min((posterior_error(v * np.eye(n)) for v in (3e5, 1e6, 2e6, 4e6, 8e6)), key=np.mean)
     row["smooth best"] = min((posterior_error(matern32(t_mid, axle, ell, v))
                               for ell in (0.01, 0.02, 0.04) for v in (1e6, 3e6, 6e6)), key=np.mean)
-    row["spectral"] = posterior_error(D.harmonic_prior_covariance(problem.forces, t_mid, axle)
+    row["spectral"] = posterior_error(D.harmonic_prior_covariance(problem.passages[0].forces, t_mid, axle)
                                       + 1e-6 * np.eye(n))
     return row
 

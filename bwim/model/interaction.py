@@ -198,7 +198,7 @@ def crossing_grid(problem: Problem, beam: Beam) -> CrossingGrid:
     freqs = list(beam.natural_frequencies[: problem.simulation.modes_resolved])
     names = [f"bridge mode {i + 1}" for i in range(len(freqs))]
     for k, passage in enumerate(problem.passages):
-        if passage.vehicle is not None:
+        if passage.kind == "vehicle":
             vf = vehicle_frequencies(passage.vehicle)
             freqs += list(vf)
             label = "vehicle" if len(problem.passages) == 1 else f"vehicle {k + 1}"
@@ -258,17 +258,14 @@ over a few runs (speeds) of one structure keeps them all; each is a short chain 
 
 
 def _event_vehicle(problem: Problem):
-    vehicles = [p.vehicle for p in problem.passages]
-    if any(v is None for v in vehicles):
-        if len(vehicles) > 1:
-            raise ValueError("vehicles: every vehicle of an event needs a model")
+    if problem.crosses != "vehicle":
         return None
-    return CompositeVehicle(vehicles)
+    return CompositeVehicle([p.vehicle for p in problem.passages])
 
 
 def _structure(problem: Problem, grid: CrossingGrid) -> _Structure:
-    vehicles = [p.vehicle for p in problem.passages]
-    keys = None if vehicles[0] is None else tuple(structure_key(v) for v in vehicles)
+    keys = tuple(structure_key(p.vehicle) for p in problem.passages) \
+        if problem.crosses == "vehicle" else None
     b = problem.bridge
     fixity = tuple(k / b.flexural_rigidity for k in (*b.support_rotational_stiffness,
                                                     *b.support_vertical_stiffness))
@@ -594,7 +591,10 @@ def axle_speeds(problem: Problem) -> np.ndarray:
 def crossing_inputs(problem: Problem, grid: CrossingGrid) -> CrossingInputs:
     xs = axle_positions(problem, grid)
     v = axle_speeds(problem)
-    if problem.vehicle is None:
+    if problem.crosses == "geometry":
+        raise ValueError("simulate: the problem gives the axle geometry only ([vehicle] "
+                         "axle_spacings): no vehicle model or prescribed forces to simulate")
+    if problem.crosses == "forces":
         from bwim.model.vehicle import moving_force_values
 
         forces = moving_force_values(problem, grid.times - grid.t0)

@@ -84,7 +84,7 @@ def simulate_crossing_numpy(problem: Problem) -> dict:
     beam = beam_for(problem.bridge)
     grid = crossing_grid(problem, beam)
     inputs = crossing_inputs(problem, grid)
-    veh = None if problem.vehicle is None else _NumericEvent([p.vehicle for p in problem.passages])
+    veh = None if problem.crosses != "vehicle" else _NumericEvent([p.vehicle for p in problem.passages])
     v = axle_speeds(problem)
     h = grid.time_step
     n_b = beam.n_dof

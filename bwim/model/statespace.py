@@ -391,15 +391,9 @@ def zoh_discretise(A, B, h: float):
 
 
 def axle_positions(problem, t) -> np.ndarray:
-    """x_i(t) = v (t - entry_time) - offset_i [m] for every axle (N, a), front axle first.
-
-    Uses ``problem.axle_positions(t)`` when the problem provides it (several vehicles).
-    """
-    t = np.asarray(t, dtype=float)
-    if hasattr(problem, "axle_positions"):
-        return np.asarray(problem.axle_positions(t), dtype=float)
-    off = np.asarray(problem.axle_offsets, dtype=float)
-    return problem.speed * (t[:, None] - problem.entry_time) - off[None, :]
+    """x_i(t) = v (t - entry_time) - offset_i [m] for every axle (N, a), front axle first
+    (:meth:`bwim.problem.Problem.axle_positions`: every passage of the event)."""
+    return np.asarray(problem.axle_positions(np.asarray(t, dtype=float)), dtype=float)
 
 
 def model_for_problem(problem, sample_interval: float, modes: int | None = None,

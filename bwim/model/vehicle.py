@@ -181,7 +181,7 @@ class MovingForce:
 
 def moving_force_values(problem, t_rel) -> np.ndarray:
     """(len(t_rel), n_forces) values of the problem's prescribed forces [N]."""
-    return np.column_stack([f(t_rel) for f in problem.forces])
+    return np.column_stack([f(t_rel) for p in problem.passages for f in p.forces])
 
 
 # --------------------------------------------------------------------------- vehicles from a description

@@ -321,7 +321,7 @@ def study_from_dict(data: dict, source: Path) -> Study:
             except ValueError as exc:
                 shown = ", ".join(f"{k} = {v!r}" for k, v in values.items())
                 raise ValueError(f"study: scenario {sid} ({shown}): {exc}") from None
-            if problem.vehicle is None and problem.forces is None and not problem.traffic:
+            if problem.crosses == "geometry":
                 raise ValueError(f"study.problem {problem_path}: the base problem has no vehicle or "
                                  f"forces to simulate (axle geometry only)")
             n_axles = max(n_axles, problem.n_axles)
@@ -429,7 +429,7 @@ def _run_scenario(task: dict) -> list[dict]:
     groups = axle_groups(problem)
     multi = [g for g in groups if len(g) > 1]
     base = {"scenario": task["scenario"], "scenario_hash": task["hash"], "code": code_fingerprint(),
-            "speed_m_s": problem.speed, "road": problem.road.profile,
+            "speed_m_s": problem.passages[0].speed, "road": problem.road.profile,
             "roughness_Gd0_1e-6m3": _roughness(problem.road.profile),
             "noise_level": problem.measurement.noise_level, "n_axles": problem.n_axles,
             "axle_groups": "|".join("-".join(str(i + 1) for i in g) for g in groups),
