@@ -14,3 +14,11 @@ def geometry_problem(bridge, sensors, spacings, speed, sampling_rate=100.0, extr
     if extra_ident:
         data["identification"] = dict(extra_ident)
     return problem_from_dict(data)
+
+
+def with_passage(problem, **changes):
+    """``problem`` with its one passage changed (``speed``, ``entry_time``, ``vehicle``, ...)."""
+    import dataclasses
+
+    (passage,) = problem.passages
+    return dataclasses.replace(problem, passages=(dataclasses.replace(passage, **changes),))

@@ -124,11 +124,11 @@ def test_static_data_are_fitted_exactly_by_the_matrix_method():
     runs = []
     for truck, speed in (("two_axle.toml", 10.0), ("three_s_two.toml", 20.0)):
         q = truck_problem(truck, speed)
-        t = np.arange(0.0, q.crossing_duration + 0.2, 1 / RATE)
+        t = np.arange(0.0, q.passages[0].crossing_duration(L) + 0.2, 1 / RATE)
         x = q.axle_positions(t)
         z = sum(w * closed_form_values(x[:, i], L, SENSORS) for i, w in enumerate(q.static_axle_loads))
         runs.append(CalibrationRun(t=t, measured=z, axle_weights=q.static_axle_loads,
-                                   axle_offsets=q.axle_offsets, speed=speed, name=truck))
+                                   axle_offsets=q.passages[0].axle_offsets, speed=speed, name=truck))
     truth = closed_form_values(X_DENSE, L, SENSORS)
     for kw in ({"vibration": "none", "regularization": 0.0},
                {"vibration": 5.0, "regularization": 0.0},
@@ -146,12 +146,12 @@ def test_gcv_shortcut_equals_the_brute_force_regularised_solution():
     # directly, with the vibration unknowns in the system and a fixed lambda
     rng = np.random.default_rng(5)
     q = truck_problem("three_axle_rigid.toml", 15.0)
-    t = np.arange(0.0, q.crossing_duration, 1 / RATE)
+    t = np.arange(0.0, q.passages[0].crossing_duration(L), 1 / RATE)
     x = q.axle_positions(t)
     w = q.static_axle_loads
     z = sum(wi * closed_form_values(x[:, i], L, SENSORS) for i, wi in enumerate(w))
     z = z + 0.03 * z.std(axis=0) * rng.standard_normal(z.shape)
-    run = CalibrationRun(t=t, measured=z, axle_weights=w, axle_offsets=q.axle_offsets,
+    run = CalibrationRun(t=t, measured=z, axle_weights=w, axle_offsets=q.passages[0].axle_offsets,
                          speed=15.0)
     lam, freq = 3.0, 5.5
     cal = calibrate(REF, [run], grid_spacing=1.0, regularization=lam, vibration=freq,
@@ -160,7 +160,7 @@ def test_gcv_shortcut_equals_the_brute_force_regularised_solution():
     grid = calibration_grid(L, SENSORS, 1.0)
     on = ((x >= 0) & (x <= L)).any(axis=1)
     a = hat_matrix(grid, x[on], w)[:, 1:-1]                   # zero at the rigid supports
-    events = np.concatenate([q.axle_offsets, L + np.asarray(q.axle_offsets)]) / 15.0
+    events = np.concatenate([q.passages[0].axle_offsets, L + np.asarray(q.passages[0].axle_offsets)]) / 15.0
     nb = vibration_columns(t[on], freq, 3.0, events)
     xmat = np.hstack([nb, a])
     n, m = xmat.shape[0], nb.shape[1]
@@ -224,11 +224,11 @@ def test_end_ordinates_are_free_only_on_springs_with_rotational_restraint():
     fe = resolve(on_springs, "fe")
     assert abs(fe.values[0, 0]) > 0.05 * fe.values[:, 0].max()
     q = truck_problem("two_axle.toml", 10.0)
-    t = np.arange(0.0, q.crossing_duration, 1 / RATE)
+    t = np.arange(0.0, q.passages[0].crossing_duration(L), 1 / RATE)
     x = q.axle_positions(t)
     z = sum(w * fe(x[:, i]) for i, w in enumerate(q.static_axle_loads))
     run = CalibrationRun(t=t, measured=z, axle_weights=q.static_axle_loads,
-                         axle_offsets=q.axle_offsets, speed=10.0)
+                         axle_offsets=q.passages[0].axle_offsets, speed=10.0)
     free = calibrate(on_springs, [run], vibration="none", regularization=0.0, reestimate=False)
     held = calibrate(on_springs, [run], vibration="none", regularization=0.0, reestimate=False,
                      zero_at_supports=True)

@@ -10,6 +10,7 @@ import pytest
 
 import bwim
 from bwim.model.interaction import simulate_crossing
+from factories import with_passage
 
 REFERENCE = Path(__file__).resolve().parents[1] / "problems" / "reference.toml"
 
@@ -30,10 +31,10 @@ def test_compiled_backend_reproduces_the_casadi_graph(tmp_path, monkeypatch):
         assert np.abs(a[key] - b[key]).max() <= 1e-12 * np.abs(a[key]).max(), key
     assert list(tmp_path.glob("bwim_chunk_*.so")), "the library is kept in the cache folder"
     # another speed: the same structure, no new compilation
-    faster = dataclasses.replace(compiled, speed=27.0)
+    faster = with_passage(compiled, speed=27.0)
     c = simulate_crossing(faster)
     assert c["build_time"] < 0.5
-    assert np.abs(c["moments"] - simulate_crossing(dataclasses.replace(problem, speed=27.0))["moments"]).max() \
+    assert np.abs(c["moments"] - simulate_crossing(with_passage(problem, speed=27.0))["moments"]).max() \
         <= 1e-12 * np.abs(c["moments"]).max()
 
 

@@ -357,7 +357,7 @@ def test_two_forces_at_5_percent_noise_no_lambda_gives_usc_a_clear_margin_though
 
     white = [posterior_error(v * np.eye(len(cells))) for v in (3e5, 1e6, 3e6, 1e7)]
     assert min(np.mean(e / base) for e in white) > 0.85
-    spectral = posterior_error(D.harmonic_prior_covariance(problem.forces, t_mid, axle) + 1e-6 * np.eye(len(cells)))
+    spectral = posterior_error(D.harmonic_prior_covariance(problem.passages[0].forces, t_mid, axle) + 1e-6 * np.eye(len(cells)))
     assert np.all(spectral < 0.3 * base)
 
 

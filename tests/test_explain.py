@@ -17,6 +17,7 @@ from bwim.model.bridge import BridgeParameters
 from bwim.estimators import static
 from bwim.influence import closed_form_values
 from bwim.record import Record
+from factories import with_passage
 
 ROOT = Path(__file__).resolve().parent.parent
 P3 = bwim.load_problem(ROOT / "problems" / "static_3axle.toml")
@@ -25,7 +26,8 @@ P5_PATH = ROOT / "problems" / "static_5axle.toml"
 
 def crossing_record(problem, weights, rate):
     """Moments of constant weights from the printed closed form (Eq. 3.56)."""
-    t = problem.entry_time + np.arange(-0.02, problem.crossing_duration + 0.05, 1.0 / rate)
+    (v,) = problem.passages
+    t = v.entry_time + np.arange(-0.02, v.crossing_duration(problem.bridge.span) + 0.05, 1.0 / rate)
     x = problem.axle_positions(t)
     m = sum(w * closed_form_values(x[:, i], problem.bridge.span, problem.sensor_positions)
             for i, w in enumerate(weights))
@@ -83,9 +85,9 @@ def test_dp_sizes_are_those_the_dp_solves(method, modes):
     from bwim.estimators import dp
 
     small = dataclasses.replace(
-        P3, bridge=BridgeParameters(span=30.0, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
-                                    damping_ratio=0.02, elements=8),
-        forces=None)
+        with_passage(P3, forces=None),
+        bridge=BridgeParameters(span=30.0, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
+                                damping_ratio=0.02, elements=8))
     rec = crossing_record(small, [60e3, 95e3, 95e3], rate=60.0)
     ex = explain.explain(small, rec, method, regularization=1e-3, modes=modes)
     est = bwim.identify(small, rec, method=method, regularization=1e-3, modes=modes)

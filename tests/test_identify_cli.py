@@ -21,8 +21,9 @@ P5 = bwim.load_problem(P5_PATH)
 
 def crossing(problem, weights, rate):
     """t, axle positions and moments of constant weights from the printed Eq. 3.56."""
-    t = problem.entry_time + np.arange(-0.02, problem.crossing_duration + 0.1, 1.0 / rate)
-    x = problem.speed * (t[:, None] - problem.entry_time) - np.asarray(problem.axle_offsets)[None, :]
+    (v,) = problem.passages
+    t = v.entry_time + np.arange(-0.02, v.crossing_duration(problem.bridge.span) + 0.1, 1.0 / rate)
+    x = v.speed * (t[:, None] - v.entry_time) - np.asarray(v.axle_offsets)[None, :]
     m = sum(w * closed_form_values(x[:, i], problem.bridge.span, problem.sensor_positions)
             for i, w in enumerate(weights))
     return t, x, m

@@ -227,7 +227,7 @@ def test_smooth_road_mean_axle_force_on_bridge_equals_static_load(reference_reco
 
 def test_half_car_matrices_are_symmetric_for_any_parameters():
     rng = np.random.default_rng(5)
-    ref = load_problem(REFERENCE).vehicle
+    ref = load_problem(REFERENCE).passages[0].vehicle
     cars = [ref]
     for _ in range(5):
         spacing = rng.uniform(2, 8)
@@ -600,9 +600,10 @@ def test_a_bump_in_the_road_first_presses_the_wheel_harder_onto_the_deck(tmp_pat
     extra = rec.axle_forces[climbing, 0] - static
     assert np.all(extra > 0)
     # early on the ramp the axle barely moves: the extra force is close to k_t r + c_t r'
-    kt, ct = prob.vehicle.tyre_stiffness[0], prob.vehicle.tyre_damping[0]
+    (v,) = prob.passages
+    kt, ct = v.vehicle.tyre_stiffness[0], v.vehicle.tyre_damping[0]
     r_under = np.interp(xf[climbing], x, r)
-    rate = prob.speed * np.gradient(r, x)
+    rate = v.speed * np.gradient(r, x)
     push = kt * r_under + ct * np.interp(xf[climbing], x, rate)
     assert extra[-1] == pytest.approx(push[-1], rel=0.25)
     # before the bump the force is at its static value

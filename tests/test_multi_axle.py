@@ -12,6 +12,7 @@ import bwim
 from bwim.model.interaction import simulate_crossing
 from bwim.problem import load_vehicle, problem_from_dict
 from bwim.model.vehicle import half_car_as_rigid_bodies
+from factories import with_passage
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 
@@ -57,7 +58,7 @@ def test_articulated_vehicle_matrices_are_symmetric_and_positive_definite_on_tyr
 def test_half_car_in_the_general_description_gives_the_same_record():
     problem = bwim.load_problem(PROBLEMS / "reference.toml")
     problem = dataclasses.replace(problem, road=dataclasses.replace(problem.road, profile="ISO-B"))
-    general = dataclasses.replace(problem, vehicle=half_car_as_rigid_bodies(problem.vehicle))
+    general = with_passage(problem, vehicle=half_car_as_rigid_bodies(problem.passages[0].vehicle))
     a = simulate_crossing(problem)
     b = simulate_crossing(general)
     for key in ("axle_forces", "moments", "R"):

@@ -44,7 +44,7 @@ def test_reference_problem_loads_with_the_values_of_the_issue():
     b = p.bridge
     assert (b.span, b.flexural_rigidity, b.mass_per_length, b.damping_ratio, b.elements) == \
         (30.0, 1.274916e11, 12000.0, 0.02, 30)
-    v = p.vehicle
+    v = p.passages[0].vehicle
     assert v.body_mass == 17735.0 and v.pitch_inertia == 1.47e5
     assert v.axle_masses == (1500.0, 1500.0)
     assert v.axle_spacing == 4.26 and v.cg_from_front_axle == 1.92
@@ -52,15 +52,15 @@ def test_reference_problem_loads_with_the_values_of_the_issue():
     assert v.suspension_damping == (3.0e4, 4.0e4)
     assert v.tyre_stiffness == (3.74e6, 4.6e6)
     assert v.tyre_damping == (3.9e3, 4.3e3)
-    assert p.speed == 20.0 and p.entry_time == 0.0
-    assert p.axle_offsets == (0.0, 4.26) and p.n_axles == 2
+    assert p.passages[0].speed == 20.0 and p.passages[0].entry_time == 0.0
+    assert p.passages[0].axle_offsets == (0.0, 4.26) and p.n_axles == 2
     assert p.road.profile == "smooth" and p.road.seed == 1
     assert p.sensor_positions == (7.5, 15.0, 22.5)
     m = p.measurement
     assert (m.sampling_rate, m.noise_level, m.noise_seed) == (1000.0, 0.0, 1)
     assert p.simulation.time_step is None and p.simulation.tail == 0.0
     assert p.source == REFERENCE
-    assert p.crossing_duration == pytest.approx((30.0 + 4.26) / 20.0)
+    assert p.passages[0].crossing_duration(p.bridge.span) == pytest.approx((30.0 + 4.26) / 20.0)
 
 
 def test_problem_from_dict_does_not_consume_the_callers_dict(reference_dict):
@@ -77,7 +77,7 @@ def test_optional_sections_take_their_defaults(reference_dict):
     assert p.road.profile == "smooth"
     assert p.measurement.sampling_rate == 1000.0 and p.measurement.noise_level == 0.0
     assert p.bridge.damping_ratio == 0.02 and p.bridge.elements == 30
-    assert p.vehicle.tyre_damping == (0.0, 0.0)
+    assert p.passages[0].vehicle.tyre_damping == (0.0, 0.0)
 
 
 def test_damping_ratio_list_is_kept_per_mode(reference_dict):
@@ -244,11 +244,12 @@ positions = [10.0, 20.0]
 
 def test_axle_spacings_problem_gives_the_axle_offsets(tmp_path):
     p = load_problem(write_problem(tmp_path, AXLES_ONLY))
-    assert p.vehicle is None
-    np.testing.assert_allclose(p.axle_offsets, [0.0, 3.6, 4.9, 10.0, 11.3], rtol=1e-15)
+    (v,) = p.passages
+    assert v.vehicle is None
+    np.testing.assert_allclose(v.axle_offsets, [0.0, 3.6, 4.9, 10.0, 11.3], rtol=1e-15)
     assert p.n_axles == 5
-    assert p.speed == 22.0 and p.entry_time == 0.4
-    assert p.crossing_duration == pytest.approx((30.0 + 11.3) / 22.0)
+    assert v.speed == 22.0 and v.entry_time == 0.4
+    assert v.crossing_duration(p.bridge.span) == pytest.approx((30.0 + 11.3) / 22.0)
 
 
 @pytest.mark.parametrize("line, field", [
@@ -286,3 +287,114 @@ def test_relative_csv_path_resolves_from_the_problem_folder(tmp_path, monkeypatc
     # absolute paths are kept as written
     assert p.resolve_path(str(folder / "x.csv")) == folder / "x.csv"
     assert path.exists()
+
+
+# ----------------------------------------------------------------------------- what crosses: passages
+PROBLEMS = REFERENCE.parent
+
+
+@pytest.mark.parametrize("name, kind, n_passages", [
+    ("reference.toml", "vehicle", 1),
+    ("event_two_trucks.toml", "vehicle", 2),
+    ("two_moving_forces.toml", "forces", 1),
+    ("static_3axle.toml", "forces", 1),
+    ("static_5axle.toml", "geometry", 1),
+    ("measured_template.toml", "geometry", 1),
+])
+def test_each_bundled_problem_states_what_crosses(name, kind, n_passages):
+    p = load_problem(PROBLEMS / name)
+    assert p.crosses == kind
+    assert len(p.passages) == n_passages
+    assert all(q.kind == kind for q in p.passages)
+    assert (p.static_axle_loads is None) == (kind == "geometry")
+
+
+def _passages_problem(passages):
+    from bwim.model.bridge import BridgeParameters
+
+    return Problem(bridge=BridgeParameters(span=30.0, flexural_rigidity=1.274916e11,
+                                           mass_per_length=12000.0),
+                   sensor_positions=(15.0,), passages=passages)
+
+
+def test_mixed_or_empty_passages_are_refused_naming_the_field():
+    from bwim.model.vehicle import MovingForce
+    from bwim.problem import Passage
+
+    car = load_problem(REFERENCE).passages[0].vehicle
+    truck = Passage(20.0, vehicle=car)
+    axles = Passage(20.0, 2.0, axle_offsets=(0.0, 4.26))
+    forces = Passage(20.0, forces=(MovingForce(offset=0.0, static=1e5),))
+    assert _passages_problem([truck, Passage(20.0, 2.0, vehicle=car)]).crosses == "vehicle"
+    assert _passages_problem([axles, axles]).crosses == "geometry"
+    with pytest.raises(ValueError, match=r"passages: .*one kind.*vehicle and geometry"):
+        _passages_problem((truck, axles))
+    with pytest.raises(ValueError, match=r"passages: .*one kind.*vehicle and forces"):
+        _passages_problem((forces, truck))
+    with pytest.raises(ValueError, match=r"passages: prescribed forces cross as one passage"):
+        _passages_problem((forces, forces))
+    for empty in ((), None):
+        with pytest.raises(ValueError, match=r"passages must be a non-empty sequence"):
+            _passages_problem(empty)
+
+
+def test_a_passage_takes_its_axles_from_its_vehicle_or_forces_and_refuses_a_disagreement():
+    from bwim.model.vehicle import MovingForce
+    from bwim.problem import Passage
+
+    car = load_problem(REFERENCE).passages[0].vehicle
+    assert Passage(20.0, vehicle=car).axle_offsets == (0.0, 4.26)
+    forces = (MovingForce(offset=0.0, static=1e5), MovingForce(offset=3.0, static=1e5))
+    assert Passage(20.0, forces=forces).axle_offsets == (0.0, 3.0)
+    with pytest.raises(ValueError, match=r"passage.axle_offsets \[0.0, 4.0\] differ"):
+        Passage(20.0, axle_offsets=(0.0, 4.0), vehicle=car)
+    with pytest.raises(ValueError, match=r"passage.axle_offsets: .*geometry only"):
+        Passage(20.0)
+    with pytest.raises(ValueError, match=r"passage: give either a vehicle model or prescribed forces"):
+        Passage(20.0, vehicle=car, forces=forces)
+    with pytest.raises(ValueError, match=r"passage.speed"):
+        Passage(0.0, vehicle=car)
+    with pytest.raises(ValueError, match=r"passage.vehicle must be a HalfCar or a RigidBodyVehicle"):
+        Passage(20.0, vehicle="truck")
+
+
+def test_vehicles_array_gives_the_passages_and_no_separate_single_vehicle_fields():
+    from dataclasses import fields as dc_fields
+
+    from bwim.problem import Passage, load_vehicle
+
+    p = load_problem(PROBLEMS / "event_two_trucks.toml")
+    first = Passage(20.0, 0.0, vehicle=load_vehicle(PROBLEMS / "vehicles" / "three_s_two.toml"))
+    second = Passage(20.0, 1.67, vehicle=load_vehicle(PROBLEMS / "vehicles" / "two_axle.toml"))
+    assert p.passages == (first, second)
+    names = {f.name for f in dc_fields(Problem)}
+    assert names.isdisjoint({"speed", "entry_time", "axle_offsets", "vehicle", "forces", "traffic"})
+    for name in ("speed", "entry_time", "axle_offsets", "vehicle", "crossing_duration"):
+        assert not hasattr(p, name), name
+    assert p.n_axles == 7
+    np.testing.assert_array_equal(p.static_axle_loads, np.concatenate(
+        [first.vehicle.static_axle_loads, second.vehicle.static_axle_loads]))
+
+
+def test_vehicles_array_with_forces_is_refused(reference_dict):
+    d = copy.deepcopy(reference_dict)
+    del d["vehicle"]
+    d["vehicles"] = [{"file": "vehicles/two_axle.toml", "speed": 20.0}]
+    d["forces"] = [{"offset": 0.0, "static": 1e5}]
+    with pytest.raises(ValueError, match=r"either \[\[vehicles\]\] or \[\[forces\]\]"):
+        problem_from_dict(d, source=REFERENCE)
+
+
+def test_forces_out_of_order_are_refused_naming_the_forces(reference_dict):
+    d = copy.deepcopy(reference_dict)
+    d["vehicle"] = {"speed": 20.0}
+    d["forces"] = [{"offset": 0.0, "static": 1e5}, {"offset": 4.0, "static": 1e5},
+                   {"offset": 2.0, "static": 1e5}]
+    with pytest.raises(ValueError, match=r"forces: the offsets must start at 0"):
+        problem_from_dict(d)
+
+
+def test_simulating_axle_geometry_only_is_refused_with_a_clear_error():
+    p = load_problem(PROBLEMS / "static_5axle.toml")
+    with pytest.raises(ValueError, match=r"simulate: .*axle geometry only"):
+        bwim.simulate(p)

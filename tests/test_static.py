@@ -18,6 +18,7 @@ from bwim.estimators.static import identify_static
 from bwim.influence import closed_form_values
 from bwim.scoring import weight_error_percent
 from bwim.record import Record
+from factories import with_passage
 
 PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
 REF = bwim.load_problem(PROBLEMS / "reference.toml")
@@ -33,15 +34,17 @@ SOLVERS = ["ipopt", "sqpmethod"]
 
 def influence_rows(problem, t):
     """(NT, k, n): IL_j(x_i(t)) from the printed Eq. 3.56, axle i at v (t - t_entry) - offset_i."""
-    off = np.asarray(problem.axle_offsets)
-    x = problem.speed * (np.asarray(t)[:, None] - problem.entry_time) - off[None, :]
+    (v,) = problem.passages
+    off = np.asarray(v.axle_offsets)
+    x = v.speed * (np.asarray(t)[:, None] - v.entry_time) - off[None, :]
     return np.stack([closed_form_values(x[:, i], problem.bridge.span, problem.sensor_positions)
                      for i in range(off.size)], axis=-1)
 
 
 def synthetic(problem, weights, rate=500.0, noise=0.0, seed=0):
     """A record of the crossing with constant weights (Eq. 3.57), optional white noise [N m]."""
-    t = problem.entry_time - 0.05 + np.arange(0.0, problem.crossing_duration + 0.15, 1.0 / rate)
+    (v,) = problem.passages
+    t = v.entry_time - 0.05 + np.arange(0.0, v.crossing_duration(problem.bridge.span) + 0.15, 1.0 / rate)
     a = influence_rows(problem, t)
     z = a @ np.asarray(weights, dtype=float)
     if noise:
@@ -136,7 +139,7 @@ def test_one_built_solver_serves_many_records_of_the_same_length():
     first = identify_static(problem, synthetic(problem, weights)[0])
     assert first.info["solver_cached"] is False
     # other weights, sensors and entry time (same counts, same length): data only, no rebuild
-    other = replace(problem, sensor_positions=(5.0, 12.0, 25.0), entry_time=0.4)
+    other = replace(with_passage(problem, entry_time=0.4), sensor_positions=(5.0, 12.0, 25.0))
     rec = synthetic(other, [70.0e3, 120.0e3])[0]
     assert rec.n_samples == first.t.size
     again = identify_static(other, rec)
@@ -147,7 +150,7 @@ def test_one_built_solver_serves_many_records_of_the_same_length():
 
 
 def test_record_at_another_sampling_rate_and_entry_time():
-    problem = replace(REF, entry_time=0.37)
+    problem = with_passage(REF, entry_time=0.37)
     record, _ = synthetic(problem, [100.0e3, 80.0e3], rate=137.0)
     est = identify_static(problem, record)
     np.testing.assert_allclose(est.axle_weights, [100.0e3, 80.0e3], rtol=1e-6)

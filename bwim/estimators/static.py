@@ -248,7 +248,7 @@ def identify_static(problem, record, solver: str | None = None, influence_lines=
     Parameters
     ----------
     problem : bwim.problem.Problem
-        Bridge, sensors, speed, ``entry_time`` and ``axle_offsets``; ``identification.weight_cap``
+        Bridge, sensors and ``passages`` (speed, entry time, axle offsets); ``identification.weight_cap``
         [N] is the default upper bound and ``identification.solver`` the default solver.
     record : bwim.record.Record
         ``t`` [s] and ``measured_moments`` (NT, k) [N m]; any sampling rate.
