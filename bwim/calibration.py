@@ -75,11 +75,13 @@ that unit.
 
 Units: positions [m], times [s], weights [N], frequencies [Hz], moments [N m] (lines [m]) or
 strain [-] (lines [1/N]).  Signs: :mod:`bwim.conventions`.
+
+The runs file of ``bwim calibrate`` is read by :mod:`bwim.calibration_runs`; the figure is
+:func:`bwim.plots.plot_calibration`.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-import json
 import math
 from pathlib import Path
 
@@ -214,7 +216,7 @@ class CalibrationRun:
                       info={"source": self.name})
 
 
-def _check_run_fits(run: CalibrationRun, span: float, n_sensors: int) -> None:
+def check_run_fits(run: CalibrationRun, span: float, n_sensors: int) -> None:
     """The run's sensors are the problem's and its record covers the whole crossing."""
     k = run.measured.shape[1]
     if k != n_sensors:
@@ -656,7 +658,7 @@ def calibrate(problem, runs, grid_spacing: float | None = None, grid=None,
     for run in runs:
         if not isinstance(run, CalibrationRun):
             raise ValueError(f"calibrate: runs must be CalibrationRun objects, got {type(run).__name__}")
-        _check_run_fits(run, span, k)
+        check_run_fits(run, span, k)
     reg = _regularization_arg(regularization)
     vib = _vibration_arg(vibration)
     if isinstance(vibration_modes, bool) or not isinstance(vibration_modes, (int, np.integer)) \
@@ -781,121 +783,6 @@ def _reweigh(problem, run: CalibrationRun, rep: RunReport, il: InfluenceLines) -
                    solver_status=est.solver_status)
 
 
-# ------------------------------------------------------------------------------------ files
-_RUN_KEYS = {"name", "measurements", "truck", "axle_weights", "axle_spacings", "axle_count",
-             "speed", "entry_time"}
-_SETTINGS_KEYS = {"quantity", "grid_spacing", "regularization", "vibration", "vibration_modes",
-                  "vibration_envelope", "zero_at_supports"}
-
-
-def load_runs(path, problem) -> tuple[tuple[CalibrationRun, ...], dict]:
-    """Read a RUNS.toml file: the calibration runs and the ``[calibration]`` settings.
-
-    Layout (paths relative to the file)::
-
-        [calibration]                 # optional
-        quantity = "moment"           # or "strain": what the M_j columns of the files hold
-        grid_spacing = 0.5            # [m]
-        regularization = "gcv"        # "gcv", "none" or a number >= 0
-        vibration = "auto"            # "auto", "none" or the bridge's frequencies [Hz]
-        vibration_modes = 1           # how many frequencies "auto" looks for
-        vibration_envelope = 3.0      # periods between the vibration amplitude's hats
-        zero_at_supports = "auto"     # true, false or "auto"
-
-        [[runs]]
-        name = "2-axle at 10 m/s"     # optional
-        measurements = "run1.csv"     # t, M_1..M_k
-        truck = "../vehicles/two_axle.toml"   # a vehicle file: axle offsets and static weights,
-        axle_weights = [...]          #   and/or the weights [N] from a static scale
-        axle_spacings = [4.26]        #   with the gaps [m] between axles when no truck file
-        axle_count = 2                # optional: axles the axle detectors counted
-        speed = 10.0                  # [m/s]
-        entry_time = 0.0              # [s], front axle at x = 0
-
-    Every error names the file, the run and the key.
-    """
-    from bwim.io import read_measurements
-    from bwim.problem import load_vehicle, read_toml
-
-    data, path = read_toml(path, "runs file")
-    label = f"runs file {path}"
-    data = dict(data)
-    settings = data.pop("calibration", {})
-    if not isinstance(settings, dict):
-        raise ValueError(f"{label}: [calibration] must be a table")
-    settings = dict(settings)
-    unknown = sorted(set(settings) - _SETTINGS_KEYS)
-    if unknown:
-        raise ValueError(f"{label}: unknown key(s) in [calibration]: {', '.join(unknown)}")
-    entries = data.pop("runs", None)
-    if data:
-        raise ValueError(f"{label}: unknown top-level key(s): {', '.join(sorted(data))}")
-    if not isinstance(entries, list) or not entries:
-        raise ValueError(f"{label}: needs at least one [[runs]] table")
-    runs = []
-    for j, entry in enumerate(entries):
-        where = f"{label}, runs[{j}]"
-        if not isinstance(entry, dict):
-            raise ValueError(f"{where}: must be a table [[runs]]")
-        e = dict(entry)
-        unknown = sorted(set(e) - _RUN_KEYS)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {', '.join(unknown)}")
-        for key in ("measurements", "speed"):
-            if key not in e:
-                raise ValueError(f"{where}: missing key {key}")
-        name = str(e.get("name", Path(str(e["measurements"])).stem))
-        weights = e.get("axle_weights")
-        if "truck" in e:
-            if "axle_spacings" in e:
-                raise ValueError(f"{where}: give either truck or axle_spacings, not both")
-            truck_path = Path(e["truck"])
-            if not truck_path.is_absolute():
-                truck_path = path.parent / truck_path
-            try:
-                truck = load_vehicle(truck_path)
-            except ValueError as exc:
-                raise ValueError(f"{where}: truck: {exc}") from None
-            offsets = np.asarray(truck.axle_offsets, dtype=float)
-            if weights is None:
-                weights = truck.static_axle_loads
-            elif np.size(weights) != offsets.size:
-                raise ValueError(f"{where}: axle_weights has {np.size(weights)} value(s) but the "
-                                 f"truck {truck_path.name} has {offsets.size} axles")
-        else:
-            if weights is None or "axle_spacings" not in e:
-                raise ValueError(f"{where}: give truck (a vehicle file) or both axle_weights and "
-                                 f"axle_spacings")
-            spacings = check_finite_array(f"{where}: axle_spacings", e["axle_spacings"])
-            if spacings.ndim != 1 or np.any(spacings <= 0):
-                raise ValueError(f"{where}: axle_spacings must be positive gaps [m], got "
-                                 f"{spacings.tolist()}")
-            if np.size(weights) != spacings.size + 1:
-                raise ValueError(f"{where}: {np.size(weights)} axle_weights but "
-                                 f"{spacings.size} axle_spacings: a truck of n axles has n - 1 "
-                                 f"spacings")
-            offsets = np.concatenate([[0.0], np.cumsum(spacings)])
-        meas_path = Path(e["measurements"])
-        if not meas_path.is_absolute():
-            meas_path = path.parent / meas_path
-        try:
-            rec = read_measurements(meas_path)
-        except (ValueError, FileNotFoundError) as exc:
-            raise type(exc)(f"{where}: {exc}") from None
-        try:
-            run = CalibrationRun(t=rec.t, measured=rec.measured_moments, axle_weights=weights,
-                                 axle_offsets=offsets, speed=e["speed"],
-                                 entry_time=e.get("entry_time", 0.0), name=name,
-                                 axle_count=e.get("axle_count"))
-            _check_run_fits(run, problem.bridge.span, len(problem.sensor_positions))
-        except ValueError as exc:
-            raise ValueError(f"{where} (measurements {meas_path.name}): {exc}") from None
-        if len({r.name for r in runs} | {run.name}) == len(runs):
-            raise ValueError(f"{where}: another run is already named {run.name!r}")
-        runs.append(run)
-    return tuple(runs), settings
-
-
 def model_lines(problem):
     """The model's static lines at the problem's bridge: (FE beam, closed form Eq. 3.56)."""
     from bwim import influence
@@ -909,98 +796,3 @@ def line_error_percent(calibration: Calibration, reference: InfluenceLines) -> n
     x = np.union1d(reference.positions, calibration.positions)
     ref = reference(x)
     return 100.0 * np.max(np.abs(calibration.influence_lines(x) - ref), axis=0) / np.max(np.abs(ref), axis=0)
-
-
-def plot_calibration(calibration: Calibration, problem, path) -> Path:
-    """Calibrated lines against the model's (FE beam; the closed form too when the supports are
-    not simple), one panel a sensor.  A strain line is compared with the model's moment line
-    scaled by the least-squares factor (an estimate of gamma / EI)."""
-    from bwim.plots import _pyplot
-
-    plt = _pyplot()
-    fe, cf = model_lines(problem)
-    x = np.linspace(0.0, problem.bridge.span, 601)
-    cal = calibration.influence_lines(x)
-    k = cal.shape[1]
-    fig, axes = plt.subplots(k, 1, sharex=True, figsize=(7, 2.4 * k), squeeze=False)
-    for j, ax in enumerate(axes[:, 0]):
-        scale = 1.0
-        if calibration.quantity == "strain":
-            m = fe(x)[:, j]
-            scale = float(cal[:, j] @ m / (m @ m))
-        ax.plot(x, cal[:, j], lw=1.6, label="calibrated")
-        ax.plot(x, scale * fe(x)[:, j], "--", lw=1.0, label="model (FE)")
-        if not problem.bridge.is_simply_supported:
-            ax.plot(x, scale * cf(x)[:, j], ":", lw=1.0, label="closed form (Eq. 3.56)")
-        unit = "m" if calibration.quantity == "moment" else "1/N"
-        ax.set_ylabel(f"IL_{j + 1} [{unit}]")
-        ax.set_title(f"sensor {j + 1} at x = {problem.sensor_positions[j]:g} m", fontsize=9)
-    axes[0, 0].legend(loc="upper right", fontsize=8)
-    axes[-1, 0].set_xlabel("load position x [m]")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
-def run_calibrate(args) -> int:
-    """``bwim calibrate PROBLEM.toml --runs RUNS.toml --out IL.csv [--plot]``.
-
-    Writes ``IL.csv`` (``x, IL_1..IL_k``, readable by ``bwim identify --influence-lines``),
-    ``IL.json`` next to it (the quality report: lambda, per-run residuals, the calibration
-    trucks re-weighed by Method I, and the difference from the model's line) and, with
-    ``--plot``, ``IL.png`` (calibrated against model lines).
-    """
-    from bwim.problem import load_problem
-
-    problem = load_problem(args.problem)
-    runs, settings = load_runs(args.runs, problem)
-    runs_label = f"runs file {args.runs}"
-    quantity = settings.get("quantity", "moment")
-    if quantity not in QUANTITIES:
-        raise ValueError(f"{runs_label}: calibration.quantity must be one of {', '.join(QUANTITIES)}, got {quantity!r}")
-    spacing = settings.get("grid_spacing")
-    if spacing is not None:
-        check_positive(f"{runs_label}: calibration.grid_spacing", spacing)
-    zero = settings.get("zero_at_supports", "auto")
-    try:
-        cal = calibrate(problem, runs, grid_spacing=spacing,
-                        regularization=settings.get("regularization", "gcv"),
-                        vibration=settings.get("vibration", "auto"),
-                        vibration_modes=settings.get("vibration_modes", 1),
-                        vibration_envelope=settings.get("vibration_envelope", 3.0),
-                        zero_at_supports=zero, quantity=quantity)
-    except ValueError as exc:
-        raise ValueError(f"{runs_label}: {exc}") from None
-
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cal.write_csv(out)
-    report = {"problem": str(args.problem), "runs_file": str(args.runs),
-              "influence_lines_csv": str(out)}
-    report.update(cal.report())
-    fe, cf = model_lines(problem)
-    if quantity == "moment":
-        report["difference_from_fe_line_percent_of_peak"] = line_error_percent(cal, fe).tolist()
-        report["difference_from_closed_form_percent_of_peak"] = line_error_percent(cal, cf).tolist()
-    else:
-        x = cal.positions
-        m, e = fe(x), cal.values
-        # least-squares factor between the model's moment line and the strain line (Eq. 3.53)
-        report["effective_EI_over_gamma_Nm"] = (np.sum(m * m, axis=0) / np.sum(m * e, axis=0)).tolist()
-    json_path = out.with_suffix(".json")
-    json_path.write_text(json.dumps(report, indent=2, allow_nan=False))
-    written = [out, json_path]
-    if getattr(args, "plot", False):
-        written.append(plot_calibration(cal, problem, out.with_suffix(".png")))
-
-    lam = ", ".join(f"{v:.3g}" for v in cal.regularization)
-    print(f"calibrated {cal.values.shape[1]} line(s) on {cal.positions.size} nodes from "
-          f"{len(runs)} run(s), lambda [{lam}] ({cal.regularization_method}); wrote "
-          f"{', '.join(str(p) for p in written)}")
-    for r in cal.runs:
-        errs = ", ".join(f"{v:+.2f}" for v in r.weight_errors_percent)
-        print(f"  {r.name}: residual {', '.join(f'{v:.2f}' for v in r.relative_residual_percent)} %; "
-              f"re-weighed errors (axles..., gross) [%]: {errs}")
-    return 0

@@ -1,4 +1,5 @@
-"""``bwim explain``: the optimisation problem an estimator builds, as text and as a spy plot.
+"""``bwim explain``: the optimisation problem an estimator builds, as text and as a spy plot
+(:func:`bwim.plots.plot_sparsity`).
 
 For teaching: what the decision variables are and how many, which terms make the objective, the
 constraints and bounds, the solver and its options, and the sparsity of the constraint Jacobian
@@ -24,8 +25,6 @@ the problem's time grid over the crossing (geometry-only problems: sizes need no
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
-import sys
 
 import numpy as np
 
@@ -160,38 +159,6 @@ def format_text(ex: Explanation) -> str:
     for n in ex.notes:
         lines.append(f"Note: {n}")
     return "\n".join(lines).rstrip() + "\n"
-
-
-def plot(ex: Explanation, path) -> Path:
-    """Spy plots of the explanation's patterns, one panel each, as a PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    pats = [p for p in ex.patterns if p.shape[0] and p.shape[1]]
-    fig, axes = plt.subplots(1, max(1, len(pats)), figsize=(4.6 * max(1, len(pats)), 4.4), squeeze=False)
-    for ax, p in zip(axes[0], pats):
-        m, n = p.shape
-        if p.rows is not None and not p.blocks and p.nnz <= 200_000:
-            ax.plot(p.cols, p.rows, "s", ms=max(0.3, min(6.0, 300.0 / max(m, n))), color="C0", lw=0)
-            ax.set_xlim(-0.5, n - 0.5)
-            ax.set_ylim(m - 0.5, -0.5)
-        else:
-            occ = p.occupancy(400, 400)
-            ax.imshow(~occ, cmap="gray", aspect="auto", interpolation="nearest",
-                      extent=(-0.5, n - 0.5, m - 0.5, -0.5))
-        ax.set_title(f"{p.name}\n{m} x {n}, nnz {p.nnz}", fontsize=9)
-        ax.set_xlabel("column")
-        ax.set_ylabel("row")
-    if not pats:
-        axes[0, 0].text(0.5, 0.5, "no constraints, no Hessian", ha="center")
-    fig.suptitle(ex.title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
 
 
 # ====================================================================== the record
@@ -493,27 +460,3 @@ def explain(problem, record=None, method: str = "static", how: str = "record", *
     if method == "mhe":
         return explain_mhe(problem, record, how, **options)
     raise ValueError(f"explain: method must be static, dp, dp-usc or mhe, got {method!r}")
-
-
-def main(args) -> int:
-    """``bwim explain`` (see :func:`bwim.cli.build_parser`)."""
-    from bwim.problem import load_problem
-
-    problem = load_problem(args.problem)
-    record, how = record_for(problem, args.measurements)
-    opts = {k: getattr(args, k) for k in ("solver", "modes", "window") if getattr(args, k, None) is not None}
-    if args.method != "static":
-        opts.pop("solver", None) if args.method in ("dp", "dp-usc") else None
-    if args.method in ("dp", "dp-usc"):
-        opts.pop("window", None)
-    if args.method == "static":
-        opts.pop("modes", None)
-        opts.pop("window", None)
-    ex = explain(problem, record, args.method, how, **opts)
-    sys.stdout.write(format_text(ex))
-    if args.plot:
-        out = Path(args.out or Path("out") / "explain")
-        out.mkdir(parents=True, exist_ok=True)
-        path = plot(ex, out / f"sparsity_{args.method}.png")
-        print(f"wrote {path}")
-    return 0

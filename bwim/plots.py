@@ -1,10 +1,21 @@
-"""Figures (matplotlib, optional: ``pip install bwim[plot]``)."""
+"""Every figure of bwim (matplotlib, optional: ``pip install bwim[plot]``).
+
+matplotlib is imported and set up (the non-interactive Agg backend: figures are written to
+files) in :func:`_pyplot` only; every figure function here calls it, so a missing matplotlib
+gives one clear error when a figure is asked for, and never on import.
+
+Figures: a simulated record (:func:`plot_record`), ``bwim identify --plot`` (:func:`plot_fit`,
+:func:`plot_estimate_extras`), ``bwim calibrate --plot`` (:func:`plot_calibration`),
+``bwim explain --plot`` (:func:`plot_sparsity`) and a study's report
+(:func:`plot_study_distributions`, :func:`plot_study_against`, :func:`plot_study_classes`).
+"""
 from __future__ import annotations
 
 from pathlib import Path
 
 
 def _pyplot():
+    """``matplotlib.pyplot`` with the Agg backend, or a RuntimeError saying how to install it."""
     try:
         import matplotlib
 
@@ -138,3 +149,210 @@ def plot_estimate_extras(out_dir, estimate, truth=None) -> list[Path]:
         ax.set_title(f"Generalized cross-validation ({estimate.method})")
         _save(plt, fig, out_dir / "gcv.png", paths)
     return paths
+
+
+def plot_fit(path, t, measured, fitted) -> Path:
+    """Measured against fitted moments, one panel a sensor (``fit.png`` of ``bwim identify``)."""
+    plt = _pyplot()
+
+    k = measured.shape[1]
+    fig, axes = plt.subplots(k, 1, sharex=True, figsize=(7, 2.2 * k), squeeze=False)
+    for j, ax in enumerate(axes[:, 0]):
+        ax.plot(t, measured[:, j] / 1e3, lw=0.8, label="measured")
+        ax.plot(t, fitted[:, j] / 1e3, lw=1.2, label="fitted")
+        ax.set_ylabel(f"M_{j + 1} [kN m]")
+    axes[0, 0].legend(loc="upper right")
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_calibration(calibration, problem, path) -> Path:
+    """Calibrated lines against the model's (FE beam; the closed form too when the supports are
+    not simple), one panel a sensor.  A strain line is compared with the model's moment line
+    scaled by the least-squares factor (an estimate of gamma / EI)."""
+    import numpy as np
+
+    from bwim.calibration import model_lines
+
+    plt = _pyplot()
+    fe, cf = model_lines(problem)
+    x = np.linspace(0.0, problem.bridge.span, 601)
+    cal = calibration.influence_lines(x)
+    k = cal.shape[1]
+    fig, axes = plt.subplots(k, 1, sharex=True, figsize=(7, 2.4 * k), squeeze=False)
+    for j, ax in enumerate(axes[:, 0]):
+        scale = 1.0
+        if calibration.quantity == "strain":
+            m = fe(x)[:, j]
+            scale = float(cal[:, j] @ m / (m @ m))
+        ax.plot(x, cal[:, j], lw=1.6, label="calibrated")
+        ax.plot(x, scale * fe(x)[:, j], "--", lw=1.0, label="model (FE)")
+        if not problem.bridge.is_simply_supported:
+            ax.plot(x, scale * cf(x)[:, j], ":", lw=1.0, label="closed form (Eq. 3.56)")
+        unit = "m" if calibration.quantity == "moment" else "1/N"
+        ax.set_ylabel(f"IL_{j + 1} [{unit}]")
+        ax.set_title(f"sensor {j + 1} at x = {problem.sensor_positions[j]:g} m", fontsize=9)
+    axes[0, 0].legend(loc="upper right", fontsize=8)
+    axes[-1, 0].set_xlabel("load position x [m]")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_sparsity(ex, path) -> Path:
+    """Spy plots of the patterns of a :class:`bwim.explain.Explanation`, one panel each, as a PNG
+    (``bwim explain --plot``)."""
+    plt = _pyplot()
+
+    pats = [p for p in ex.patterns if p.shape[0] and p.shape[1]]
+    fig, axes = plt.subplots(1, max(1, len(pats)), figsize=(4.6 * max(1, len(pats)), 4.4), squeeze=False)
+    for ax, p in zip(axes[0], pats):
+        m, n = p.shape
+        if p.rows is not None and not p.blocks and p.nnz <= 200_000:
+            ax.plot(p.cols, p.rows, "s", ms=max(0.3, min(6.0, 300.0 / max(m, n))), color="C0", lw=0)
+            ax.set_xlim(-0.5, n - 0.5)
+            ax.set_ylim(m - 0.5, -0.5)
+        else:
+            occ = p.occupancy(400, 400)
+            ax.imshow(~occ, cmap="gray", aspect="auto", interpolation="nearest",
+                      extent=(-0.5, n - 0.5, m - 0.5, -0.5))
+        ax.set_title(f"{p.name}\n{m} x {n}, nnz {p.nnz}", fontsize=9)
+        ax.set_xlabel("column")
+        ax.set_ylabel("row")
+    if not pats:
+        axes[0, 0].text(0.5, 0.5, "no constraints, no Hessian", ha="center")
+    fig.suptitle(ex.title, fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _study_labels(study, rows):
+    """The labels of the study's methods that have at least one row with status ok."""
+    return [m.label for m in study.methods if any(r["method"] == m.label and r["status"] == "ok" for r in rows)]
+
+
+def plot_study_distributions(study, rows, path) -> Path:
+    """Histograms of the errors of each COST 323 criterion, one curve a method (a study's
+    ``errors_distribution.png``)."""
+    import numpy as np
+
+    from bwim.studies import cost323
+    from bwim.studies.report import criterion_errors
+
+    plt = _pyplot()
+    labels = _study_labels(study, rows)
+    errs = {lab: criterion_errors([r for r in rows if r["method"] == lab]) for lab in labels}
+    panels = [c for c in cost323.CRITERIA if any(errs[lab][c].size for lab in labels)]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    for ax, c in zip(axes[0], panels):
+        data = [errs[lab][c] for lab in labels]
+        allv = np.concatenate([d for d in data if d.size]) if any(d.size for d in data) else np.zeros(1)
+        lim = max(1.0, float(np.percentile(np.abs(allv), 99)) * 1.1)
+        bins = np.linspace(-lim, lim, 41)
+        for lab, d in zip(labels, data):
+            if d.size:
+                ax.hist(np.clip(d, -lim, lim), bins=bins, histtype="step", lw=1.4, label=lab)
+        ax.axvline(0, color="k", lw=0.6)
+        ax.set_xlabel(f"{cost323.CRITERION_NAMES[c]} error [%] (Eq. 3.88)")
+        ax.set_ylabel("count")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle("Error distributions per method")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_study_against(study, rows, path, key, xlabel, categorical=False) -> Path:
+    """Gross and axle weight errors against the rows' column ``key`` (a scatter, or boxes of
+    |error| per category when ``categorical``; a study's ``error_vs_*.png``)."""
+    import math
+
+    import numpy as np
+
+    from bwim.studies.report import row_number
+
+    plt = _pyplot()
+    labels = _study_labels(study, rows)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    ok = [r for r in rows if r["status"] == "ok"]
+    if categorical:
+        rough = {r["road"]: row_number(r, "roughness_Gd0_1e-6m3") for r in ok}
+        cats = sorted(rough, key=lambda p: (math.isnan(rough[p]), 0 if math.isnan(rough[p]) else rough[p], p))
+    for ax, (col, what) in zip(axes, [("err_gross", "gross weight"), ("axles", "axle weights")]):
+        for j, lab in enumerate(labels):
+            mine = [r for r in ok if r["method"] == lab]
+            if col == "err_gross":
+                pairs = [(r[key] if categorical else row_number(r, key), row_number(r, "err_gross")) for r in mine]
+            else:
+                pairs = [(r[key] if categorical else row_number(r, key), row_number(r, f"err_axle_{i}"))
+                         for r in mine for i in range(1, int(row_number(r, "n_axles")) + 1)]
+            if categorical:
+                data = [[abs(e) for c, e in pairs if c == cat and math.isfinite(e)] for cat in cats]
+                pos = np.arange(len(cats)) + (j - (len(labels) - 1) / 2) * 0.8 / max(len(labels), 1)
+                bp = ax.boxplot([d if d else [np.nan] for d in data], positions=pos,
+                                widths=0.7 / max(len(labels), 1), patch_artist=True, showfliers=False)
+                color = f"C{j}"
+                for b in bp["boxes"]:
+                    b.set_facecolor(color)
+                    b.set_alpha(0.6)
+                ax.plot([], [], color=color, lw=6, alpha=0.6, label=lab)
+            else:
+                x = np.array([p[0] for p in pairs])
+                y = np.array([p[1] for p in pairs])
+                ax.scatter(x, y, s=8, alpha=0.6, label=lab)
+        if categorical:
+            ax.set_xticks(np.arange(len(cats)))
+            ax.set_xticklabels(cats)
+            ax.set_ylabel(f"|{what} error| [%]")
+        else:
+            ax.axhline(0, color="k", lw=0.6)
+            ax.set_ylabel(f"{what} error [%]")
+        ax.set_xlabel(xlabel)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_study_classes(study, classes, path) -> Path:
+    """delta_min of each method and criterion against the COST 323 class tolerances (a study's
+    ``cost323_classes.png``)."""
+    import numpy as np
+
+    from bwim.studies import cost323
+
+    plt = _pyplot()
+    labels = list(classes)
+    crits = [c for c in cost323.CRITERIA if any(c in classes[lab] for lab in labels)]
+    fig, axes = plt.subplots(1, len(crits), figsize=(4.2 * len(crits), 3.8), squeeze=False)
+    for ax, c in zip(axes[0], crits):
+        vals = [classes[lab][c].delta_min if c in classes[lab] else np.nan for lab in labels]
+        ax.bar(np.arange(len(labels)), vals, color=[f"C{j}" for j in range(len(labels))])
+        top = np.nanmax(vals) if np.any(np.isfinite(vals)) else 1.0
+        for name, d in zip(cost323.CLASSES, cost323.TOLERANCES[c]):
+            if d <= max(top * 1.3, cost323.TOLERANCES[c][1]):
+                ax.axhline(d, color="0.4", lw=0.7, ls="--")
+                ax.text(len(labels) - 0.5, d, name, fontsize=7, va="bottom", ha="right", color="0.3")
+        for j, lab in enumerate(labels):
+            if c in classes[lab]:
+                ax.text(j, vals[j], classes[lab][c].cls, ha="center", va="bottom", fontsize=8)
+        ax.set_xticks(np.arange(len(labels)))
+        ax.set_xticklabels(labels, rotation=20, fontsize=8)
+        ax.set_ylabel("delta_min [%]")
+        ax.set_title(cost323.CRITERION_NAMES[c], fontsize=10)
+    fig.suptitle(f"COST 323 classes ({study.test_conditions}, environment {study.environment}); "
+                 "dashed: class tolerances", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

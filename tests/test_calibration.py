@@ -19,7 +19,8 @@ import bwim
 from bwim import cli
 import bwim.cache
 from bwim.calibration import (CalibrationRun, calibrate, calibration_grid, hat_matrix,
-                              load_runs, second_difference, vibration_columns)
+                              second_difference, vibration_columns)
+from bwim.calibration_runs import load_runs
 from bwim.influence import closed_form_values, from_csv, resolve
 from bwim.io import write_csv
 from bwim.scoring import weight_error_percent

@@ -48,23 +48,6 @@ def estimator_options(args) -> dict:
     return out
 
 
-def true_axle_weights(problem, truth) -> tuple[np.ndarray, str]:
-    """The static axle weights to score against [N], and where they came from.
-
-    The problem's half-car (Eq. 3.43) or prescribed forces give them exactly.  A problem with
-    only the axle geometry takes the time average of each truth force ``P_i`` while axle ``i`` is
-    on the span (as Eq. 3.87 averages identified loads).
-    """
-    static = problem.static_axle_loads
-    if static is not None:
-        return np.asarray(static, dtype=float), "problem (static axle loads)"
-    x, p = truth.axle_positions, truth.axle_forces
-    on = (x >= 0) & (x <= problem.bridge.span)
-    if not np.all(on.any(axis=0)):
-        raise ValueError("truth file: an axle is never on the span, its weight cannot be averaged")
-    return np.array([p[on[:, i], i].mean() for i in range(p.shape[1])]), "truth file (mean P_i on the span)"
-
-
 def _jsonable(value):
     """``value`` as plain JSON types, or raise TypeError."""
     if isinstance(value, np.ndarray):
@@ -101,46 +84,32 @@ def summary_dict(estimate, extra: dict | None = None) -> dict:
     return out
 
 
-def group_report(problem, estimate, true_weights=None) -> dict:
-    """Axle groups (tandem, tridem) of the event with their weights [N], whether their single
-    axles are separable (Method I: from the estimates' error correlation; unknown otherwise) and,
-    with the true weights, the group errors (Eq. 3.88 applied to the group sums)."""
-    from bwim.axle_groups import axle_groups, group_separable, group_weights, vehicle_axles
-
-    groups = axle_groups(problem)
-    vehicles = vehicle_axles(problem)
-    out = {"axle_groups": [[i + 1 for i in g] for g in groups],
-           "group_weights_N": group_weights(estimate.axle_weights, groups).tolist(),
-           "vehicle_gross_weights_N": group_weights(estimate.axle_weights, vehicles).tolist()}
-    corr = (estimate.info or {}).get("weight_correlation")
-    out["group_axles_separable"] = (group_separable(corr, groups) if corr is not None
-                                    else [True if len(g) == 1 else None for g in groups])
-    if true_weights is not None:
-        true_g = group_weights(true_weights, groups)
-        out["group_errors_percent"] = (100 * (np.asarray(out["group_weights_N"]) - true_g)
-                                       / true_g).tolist()
-        true_v = group_weights(true_weights, vehicles)
-        out["vehicle_gross_errors_percent"] = (
-            100 * (np.asarray(out["vehicle_gross_weights_N"]) - true_v) / true_v).tolist()
-    return out
+def add_parser(sub) -> None:
+    """The ``bwim identify`` subcommand and its arguments."""
+    p = sub.add_parser("identify", help="identify axle weights / loads from measured moments")
+    p.add_argument("problem", help="problem file (TOML)")
+    p.add_argument("--measurements", required=True, help="CSV t, M_1..M_k")
+    p.add_argument("--method", default="static", choices=["static", "dp", "dp-usc", "mhe"])
+    p.add_argument("--solver", default=None, help="solver name (method dependent)")
+    p.add_argument("--truth", default=None, help="truth.csv from bwim simulate, for errors")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--plot", action="store_true", help="write PNG figures")
+    p.add_argument("--influence-lines", default=None, help="CSV x, IL_1..IL_k (Method I)")
+    p.add_argument("--lambda", dest="regularization", default=None,
+                   help="regularisation: a number, gcv or lcurve (Method II)")
+    p.add_argument("--modes", type=int, default=None, help="modes kept (Method II); 0 = all FE DOFs")
+    p.add_argument("--window", type=int, default=None, help="samples per horizon (MHE)")
+    p.set_defaults(func=run)
 
 
-def _on_times(t_from, values, t_to):
-    """``values`` (n, m) sampled at ``t_from`` interpolated at ``t_to`` (unchanged if equal)."""
-    if t_from.shape == t_to.shape and np.array_equal(t_from, t_to):
-        return values
-    return np.column_stack([np.interp(t_to, t_from, values[:, j]) for j in range(values.shape[1])])
-
-
-from bwim.axle_groups import SEPARABLE_CORRELATION  # noqa: E402
-
-
-def run_identify(args) -> int:
-    """Run ``bwim identify`` for parsed ``args`` (see :func:`bwim.cli.build_parser`); returns 0."""
+def run(args) -> int:
+    """Run ``bwim identify`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
     from bwim import api
+    from bwim.axle_groups import SEPARABLE_CORRELATION
     from bwim.io import write_csv
     from bwim.io import read_measurements, read_truth
-    from bwim.scoring import load_error_percent, weight_error_percent
+    from bwim.scoring import estimate_load_errors, group_report, on_times, true_axle_weights
+    from bwim.scoring import weight_error_percent
     from bwim.problem import load_problem
 
     problem = load_problem(args.problem)
@@ -158,11 +127,9 @@ def run_identify(args) -> int:
         extra["true_axle_weights_N"] = true_w.tolist()
         extra["true_weights_from"] = source
         extra["weight_errors_percent"] = weight_error_percent(estimate.axle_weights, true_w).tolist()
-        if estimate.loads is not None and estimate.t is not None:
-            true_p = _on_times(truth.t, truth.axle_forces, np.asarray(estimate.t))
-            loads = np.asarray(estimate.loads, dtype=float)
-            true_p = np.where(np.isfinite(loads), true_p, np.nan)
-            extra["load_errors_percent"] = load_error_percent(loads, true_p).tolist()
+        load_errors = estimate_load_errors(estimate, truth)
+        if load_errors is not None:
+            extra["load_errors_percent"] = load_errors.tolist()
     extra.update(group_report(problem, estimate, true_w if truth is not None else None))
     summary = summary_dict(estimate, extra)
     (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
@@ -170,7 +137,7 @@ def run_identify(args) -> int:
     t = record.t if estimate.t is None else np.asarray(estimate.t)
     written = [out / "summary.json"]
     if estimate.fitted_moments is not None:
-        measured = _on_times(record.t, record.measured_moments, t)
+        measured = on_times(record.t, record.measured_moments, t)
         fitted = np.asarray(estimate.fitted_moments, dtype=float)
         cols = {"t": t}
         cols.update({f"M_{j + 1}": measured[:, j] for j in range(measured.shape[1])})
@@ -184,7 +151,9 @@ def run_identify(args) -> int:
         write_csv(out / "loads.csv", cols)
         written.append(out / "loads.csv")
     if getattr(args, "plot", False) and estimate.fitted_moments is not None:
-        written.append(_plot_fit(out / "fit.png", t, measured, fitted))
+        from bwim.plots import plot_fit
+
+        written.append(plot_fit(out / "fit.png", t, measured, fitted))
     if getattr(args, "plot", False):
         from bwim.plots import plot_estimate_extras   # loads vs truth, L-curve / GCV curve
 
@@ -203,24 +172,3 @@ def run_identify(args) -> int:
                   f"(estimate correlation beyond {SEPARABLE_CORRELATION}): trust the group weight, "
                   f"not the single axles")
     return 0
-
-
-def _plot_fit(path: Path, t, measured, fitted) -> Path:
-    """Measured against fitted moments, one panel a sensor."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    k = measured.shape[1]
-    fig, axes = plt.subplots(k, 1, sharex=True, figsize=(7, 2.2 * k), squeeze=False)
-    for j, ax in enumerate(axes[:, 0]):
-        ax.plot(t, measured[:, j] / 1e3, lw=0.8, label="measured")
-        ax.plot(t, fitted[:, j] / 1e3, lw=1.2, label="fitted")
-        ax.set_ylabel(f"M_{j + 1} [kN m]")
-    axes[0, 0].legend(loc="upper right")
-    axes[-1, 0].set_xlabel("t [s]")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path

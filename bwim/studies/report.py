@@ -18,7 +18,8 @@ FIGURES = {"distributions": "errors_distribution.png", "speed": "error_vs_speed.
            "roughness": "error_vs_roughness.png", "classes": "cost323_classes.png"}
 
 
-def _f(row, key) -> float:
+def row_number(row, key) -> float:
+    """``row[key]`` as a float (NaN when empty or not a number)."""
     v = row.get(key, "")
     try:
         return float(v) if v != "" else math.nan
@@ -32,16 +33,16 @@ def criterion_errors(rows) -> dict[str, np.ndarray]:
     for r in rows:
         if r.get("status") != "ok":
             continue
-        out["gross"].append(_f(r, "err_gross"))
+        out["gross"].append(row_number(r, "err_gross"))
         gi = 0
         for g in (r.get("axle_groups") or "").split("|"):
             axles = [int(a) for a in g.split("-") if a]
             if len(axles) == 1:
-                out["single"].append(_f(r, f"err_axle_{axles[0]}"))
+                out["single"].append(row_number(r, f"err_axle_{axles[0]}"))
             elif len(axles) > 1:
                 gi += 1
-                out["group"].append(_f(r, f"err_group_{gi}"))
-                out["axle_of_group"].extend(_f(r, f"err_axle_{a}") for a in axles)
+                out["group"].append(row_number(r, f"err_group_{gi}"))
+                out["axle_of_group"].extend(row_number(r, f"err_axle_{a}") for a in axles)
     return {c: np.array([e for e in v if math.isfinite(e)]) for c, v in out.items()}
 
 
@@ -59,116 +60,8 @@ def classes_by_method(study, rows) -> dict[str, dict[str, cost323.CriterionResul
     return out
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _labels_with_rows(study, rows):
-    return [m.label for m in study.methods if any(r["method"] == m.label and r["status"] == "ok" for r in rows)]
-
-
-def _figure_distributions(study, rows, path):
-    plt = _pyplot()
-    labels = _labels_with_rows(study, rows)
-    errs = {lab: criterion_errors([r for r in rows if r["method"] == lab]) for lab in labels}
-    panels = [c for c in cost323.CRITERIA if any(errs[lab][c].size for lab in labels)]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
-    for ax, c in zip(axes[0], panels):
-        data = [errs[lab][c] for lab in labels]
-        allv = np.concatenate([d for d in data if d.size]) if any(d.size for d in data) else np.zeros(1)
-        lim = max(1.0, float(np.percentile(np.abs(allv), 99)) * 1.1)
-        bins = np.linspace(-lim, lim, 41)
-        for lab, d in zip(labels, data):
-            if d.size:
-                ax.hist(np.clip(d, -lim, lim), bins=bins, histtype="step", lw=1.4, label=lab)
-        ax.axvline(0, color="k", lw=0.6)
-        ax.set_xlabel(f"{cost323.CRITERION_NAMES[c]} error [%] (Eq. 3.88)")
-        ax.set_ylabel("count")
-    axes[0, 0].legend(fontsize=8)
-    fig.suptitle("Error distributions per method")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _figure_against(study, rows, path, key, xlabel, categorical=False):
-    plt = _pyplot()
-    labels = _labels_with_rows(study, rows)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    ok = [r for r in rows if r["status"] == "ok"]
-    if categorical:
-        rough = {r["road"]: _f(r, "roughness_Gd0_1e-6m3") for r in ok}
-        cats = sorted(rough, key=lambda p: (math.isnan(rough[p]), 0 if math.isnan(rough[p]) else rough[p], p))
-    for ax, (col, what) in zip(axes, [("err_gross", "gross weight"), ("axles", "axle weights")]):
-        for j, lab in enumerate(labels):
-            mine = [r for r in ok if r["method"] == lab]
-            if col == "err_gross":
-                pairs = [(r[key] if categorical else _f(r, key), _f(r, "err_gross")) for r in mine]
-            else:
-                pairs = [(r[key] if categorical else _f(r, key), _f(r, f"err_axle_{i}"))
-                         for r in mine for i in range(1, int(_f(r, "n_axles")) + 1)]
-            if categorical:
-                data = [[abs(e) for c, e in pairs if c == cat and math.isfinite(e)] for cat in cats]
-                pos = np.arange(len(cats)) + (j - (len(labels) - 1) / 2) * 0.8 / max(len(labels), 1)
-                bp = ax.boxplot([d if d else [np.nan] for d in data], positions=pos,
-                                widths=0.7 / max(len(labels), 1), patch_artist=True, showfliers=False)
-                color = f"C{j}"
-                for b in bp["boxes"]:
-                    b.set_facecolor(color)
-                    b.set_alpha(0.6)
-                ax.plot([], [], color=color, lw=6, alpha=0.6, label=lab)
-            else:
-                x = np.array([p[0] for p in pairs])
-                y = np.array([p[1] for p in pairs])
-                ax.scatter(x, y, s=8, alpha=0.6, label=lab)
-        if categorical:
-            ax.set_xticks(np.arange(len(cats)))
-            ax.set_xticklabels(cats)
-            ax.set_ylabel(f"|{what} error| [%]")
-        else:
-            ax.axhline(0, color="k", lw=0.6)
-            ax.set_ylabel(f"{what} error [%]")
-        ax.set_xlabel(xlabel)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def _figure_classes(study, classes, path):
-    plt = _pyplot()
-    labels = list(classes)
-    crits = [c for c in cost323.CRITERIA if any(c in classes[lab] for lab in labels)]
-    fig, axes = plt.subplots(1, len(crits), figsize=(4.2 * len(crits), 3.8), squeeze=False)
-    for ax, c in zip(axes[0], crits):
-        vals = [classes[lab][c].delta_min if c in classes[lab] else np.nan for lab in labels]
-        ax.bar(np.arange(len(labels)), vals, color=[f"C{j}" for j in range(len(labels))])
-        top = np.nanmax(vals) if np.any(np.isfinite(vals)) else 1.0
-        for name, d in zip(cost323.CLASSES, cost323.TOLERANCES[c]):
-            if d <= max(top * 1.3, cost323.TOLERANCES[c][1]):
-                ax.axhline(d, color="0.4", lw=0.7, ls="--")
-                ax.text(len(labels) - 0.5, d, name, fontsize=7, va="bottom", ha="right", color="0.3")
-        for j, lab in enumerate(labels):
-            if c in classes[lab]:
-                ax.text(j, vals[j], classes[lab][c].cls, ha="center", va="bottom", fontsize=8)
-        ax.set_xticks(np.arange(len(labels)))
-        ax.set_xticklabels(labels, rotation=20, fontsize=8)
-        ax.set_ylabel("delta_min [%]")
-        ax.set_title(cost323.CRITERION_NAMES[c], fontsize=10)
-    fig.suptitle(f"COST 323 classes ({study.test_conditions}, environment {study.environment}); "
-                 "dashed: class tolerances", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
 def _median(rows, key):
-    v = [_f(r, key) for r in rows]
+    v = [row_number(r, key) for r in rows]
     v = [x for x in v if math.isfinite(x)]
     return float(np.median(v)) if v else math.nan
 
@@ -228,12 +121,14 @@ def write_report(study, rows, out, run) -> tuple[Path, dict]:
                 if mine and math.isfinite(med):
                     lines.append(f"| {m.label} | {i} | {med:.2f} |")
     if any(r["status"] == "ok" for r in rows):
-        _figure_distributions(study, rows, out / FIGURES["distributions"])
-        _figure_against(study, rows, out / FIGURES["speed"], "speed_m_s", "speed [m/s]")
-        _figure_against(study, rows, out / FIGURES["roughness"], "road",
-                        "road profile (by ISO 8608 roughness)", categorical=True)
+        from bwim import plots
+
+        plots.plot_study_distributions(study, rows, out / FIGURES["distributions"])
+        plots.plot_study_against(study, rows, out / FIGURES["speed"], "speed_m_s", "speed [m/s]")
+        plots.plot_study_against(study, rows, out / FIGURES["roughness"], "road",
+                                 "road profile (by ISO 8608 roughness)", categorical=True)
         if classes:
-            _figure_classes(study, classes, out / FIGURES["classes"])
+            plots.plot_study_classes(study, classes, out / FIGURES["classes"])
         lines += ["", "## Figures", "",
                   f"![error distributions]({FIGURES['distributions']})", "",
                   f"![error against speed]({FIGURES['speed']})", "",

@@ -416,16 +416,16 @@ def run_scenario(task: dict) -> list[dict]:
 
 def _run_scenario(task: dict) -> list[dict]:
     from bwim import api
-    from bwim.axle_groups import axle_groups, group_weights
-    from bwim.cli.identify import _on_times
-    from bwim.scoring import load_error_percent, weight_error_percent
+    from bwim.axle_groups import axle_groups
+    from bwim.scoring import estimate_load_errors, group_error_percent, true_axle_weights
+    from bwim.scoring import weight_error_percent
     from bwim.problem import problem_from_dict
 
     problem = problem_from_dict(copy.deepcopy(task["data"]), source=Path(task["source"]))
     t0 = time.perf_counter()
     record = api.simulate(problem)
     sim_time = time.perf_counter() - t0
-    true_w = np.asarray(problem.static_axle_loads, dtype=float)
+    true_w, _ = true_axle_weights(problem, record)
     groups = axle_groups(problem)
     multi = [g for g in groups if len(g) > 1]
     base = {"scenario": task["scenario"], "scenario_hash": task["hash"], "code": code_fingerprint(),
@@ -456,13 +456,11 @@ def _run_scenario(task: dict) -> list[dict]:
         row.update({f"N_{i + 1}": v for i, v in enumerate(w)})
         row.update({f"err_axle_{i + 1}": v for i, v in enumerate(err[:-1])})
         if multi:
-            ge = 100 * (group_weights(w, multi) - group_weights(true_w, multi)) / group_weights(true_w, multi)
+            ge = group_error_percent(w, true_w, multi)
             row.update({f"err_group_{j + 1}": v for j, v in enumerate(ge)})
-        if est.loads is not None and est.t is not None:
-            loads = np.asarray(est.loads, dtype=float)
-            true_p = _on_times(record.t, record.axle_forces, np.asarray(est.t))
-            true_p = np.where(np.isfinite(loads), true_p, np.nan)
-            row.update({f"load_err_{i + 1}": v for i, v in enumerate(load_error_percent(loads, true_p))})
+        load_errors = estimate_load_errors(est, record)
+        if load_errors is not None:
+            row.update({f"load_err_{i + 1}": v for i, v in enumerate(load_errors)})
         rows.append(row)
     return [{k: _fmt(v) for k, v in r.items()} for r in rows]
 
@@ -698,26 +696,3 @@ def _run(study, out, client, workers, limit, progress, report) -> StudyRun:
         rows = [r for r in read_rows(path) if r["scenario"] in ids]
         run.report, run.classes = write_report(study, rows, out, run)
     return run
-
-
-def main(args) -> int:
-    """``bwim study`` (see :func:`bwim.cli.build_parser`)."""
-    study = load_study(args.study)
-    out = Path(args.out or Path("out") / study.name)
-    try:
-        run = run_study(study, out, scheduler=args.scheduler, workers=args.workers, limit=args.limit)
-    except KeyboardInterrupt:
-        print(f"\nstudy {study.name}: interrupted; the rows written so far are kept in "
-              f"{out / RESULTS_FILE}: run the same command again to compute only the rest",
-              file=sys.stderr)
-        return 130
-    print(f"study {study.name}: {run.computed} rows computed, {run.reused} already in "
-          f"{run.out / RESULTS_FILE}, {run.wall_time_s:.1f} s on "
-          f"{'a Dask cluster' if run.workers == 'dask' else f'{run.workers} worker process(es)'}")
-    if run.classes:
-        print(f"COST 323 classes ({study.test_conditions}, environment {study.environment}):")
-        for label, cls in run.classes.items():
-            print("  " + label + ": " + ", ".join(f"{k} {v}" for k, v in cls.items()))
-    if run.report is not None:
-        print(f"wrote {run.report}")
-    return 0

@@ -1,0 +1,92 @@
+"""``bwim simulate PROBLEM.toml --out DIR [--plot]``: simulate the crossing and its record.
+
+Writes ``truth.csv`` (``t``, axle positions ``x_i``, axle forces ``P_i`` [N], moments ``M_j``
+[N m]), ``measurements.csv`` (``t``, the measured ``M_j``) and ``summary.json``; with ``--plot``
+the figures of :func:`bwim.plots.plot_record`.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _progress_printer(label: str):
+    """A ``progress(done, total)`` callback printing ``label: NN %`` to stderr every 10 %."""
+    state = {"last": -1}
+
+    def report(done: int, total: int):
+        pct = int(100 * done / max(total, 1))
+        if pct // 10 != state["last"] // 10 or done == total:
+            state["last"] = pct
+            print(f"\r{label}: {pct:3d} %", end="" if done < total else "\n", file=sys.stderr, flush=True)
+
+    return report
+
+
+def add_parser(sub) -> None:
+    """The ``bwim simulate`` subcommand and its arguments."""
+    p = sub.add_parser("simulate", help="simulate a vehicle crossing and its strain-gauge record")
+    p.add_argument("problem", help="problem file (TOML)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--plot", action="store_true", help="write PNG figures")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    """Run ``bwim simulate`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
+    from bwim import api
+    from bwim.io import write_csv
+    from bwim.problem import load_problem
+
+    problem = load_problem(args.problem)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    record = api.simulate(problem, progress=_progress_printer("simulate"))
+    run_time = time.perf_counter() - t0
+
+    n_axles = record.axle_positions.shape[1]
+    k = record.n_sensors
+    truth = {"t": record.t}
+    truth.update({f"x_{i + 1}": record.axle_positions[:, i] for i in range(n_axles)})
+    truth.update({f"P_{i + 1}": record.axle_forces[:, i] for i in range(n_axles)})
+    truth.update({f"M_{j + 1}": record.moments[:, j] for j in range(k)})
+    write_csv(out / "truth.csv", truth)
+    meas = {"t": record.t}
+    meas.update({f"M_{j + 1}": record.measured_moments[:, j] for j in range(k)})
+    write_csv(out / "measurements.csv", meas)
+
+    static = record.static_axle_loads
+    peak = np.max(record.moments, axis=0)
+    summary = {
+        "problem": str(args.problem),
+        "static_axle_loads_N": static.tolist(),
+        "gross_weight_N": float(np.sum(static)),
+        "axle_force_min_N": np.min(record.axle_forces, axis=0).tolist(),
+        "axle_force_max_N": np.max(record.axle_forces, axis=0).tolist(),
+        "sensor_positions_m": record.sensor_positions.tolist(),
+        "peak_moments_Nm": peak.tolist(),
+        "static_peak_moments_Nm": record.info["static_peak_moments"].tolist(),
+        "dynamic_amplification": (peak / record.info["static_peak_moments"]).tolist(),
+        "samples": record.n_samples,
+        "sampling_rate_Hz": record.sampling_rate,
+        "time_step_s": record.info["time_step"],
+        "negative_axle_force": bool(np.any(record.axle_forces < 0)),
+        "build_time_s": record.info["build_time"],
+        "run_time_s": run_time,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if summary["negative_axle_force"]:
+        print("warning: an axle force went negative (the wheel would leave the road); the linear "
+              "model reports it unclipped", file=sys.stderr)
+    if args.plot:
+        from bwim.plots import plot_record
+
+        plot_record(record, out)
+    print(f"wrote {out / 'truth.csv'}, {out / 'measurements.csv'}, {out / 'summary.json'} "
+          f"({record.n_samples} samples, {run_time:.2f} s)")
+    return 0
