@@ -395,7 +395,7 @@ def code_fingerprint() -> str:
     so a study resumed across code changes (or a cluster of mixed installs) shows it."""
     if not _CODE:
         h = hashlib.sha256()
-        root = Path(__file__).resolve().parent
+        root = Path(__file__).resolve().parents[1]     # the whole bwim package, not only studies/
         for f in sorted(root.rglob("*.py")):
             h.update(str(f.relative_to(root)).encode())
             h.update(f.read_bytes())
