@@ -6,10 +6,9 @@
 from __future__ import annotations
 
 from bwim.estimate import Estimate
+from bwim.estimators.settings import METHODS, resolve
 from bwim.problem import Problem
 from bwim.record import Record
-
-METHODS = ("static", "dp", "dp-usc", "mhe")
 
 
 def simulate(problem: Problem, progress=None) -> Record:
@@ -24,25 +23,29 @@ def simulate(problem: Problem, progress=None) -> Record:
     return measure(problem, simulate_crossing(problem, progress=progress))
 
 
-def identify(problem: Problem, record: Record, method: str = "static", **options) -> Estimate:
+def identify(problem: Problem, record: Record, method: str = "static", settings=None, **options) -> Estimate:
     """Identify the axle weights (and loads) of the problem's vehicle from ``record``.
 
     Parameters
     ----------
     method : "static" (Method I, Section 3.4.1), "dp" or "dp-usc" (Method II, Section 3.4.2),
         "mhe" (moving-horizon Method II).
-    options : passed to the estimator (``solver``, ``influence_lines``, ``regularization``, ...).
+    settings : the method's settings (:class:`~bwim.estimators.settings.StaticSettings`,
+        ``DPSettings`` or ``MHESettings``); default the problem's ``[identification]`` table's.
+    options : fields of those settings in place of their values (``solver``,
+        ``influence_lines``, ``regularization``, ``window``, ...); one that is not a setting of the
+        method is a :class:`~bwim.estimators.settings.SettingKeyError` (a ValueError) naming it and
+        the ones that are, before anything is built.
     """
-    if method not in METHODS:
-        raise ValueError(f"identify: method must be one of {', '.join(METHODS)}, got {method!r}")
+    settings = resolve(method, problem, settings, options)
     if method == "static":
         from bwim.estimators.static import identify_static
 
-        return identify_static(problem, record, **options)
+        return identify_static(problem, record, settings)
     if method in ("dp", "dp-usc"):
         from bwim.estimators.dp import identify_dp
 
-        return identify_dp(problem, record, usc=(method == "dp-usc"), **options)
+        return identify_dp(problem, record, usc=(method == "dp-usc"), settings=settings)
     from bwim.estimators.mhe import identify_mhe
 
-    return identify_mhe(problem, record, **options)
+    return identify_mhe(problem, record, settings)

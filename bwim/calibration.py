@@ -773,12 +773,10 @@ def run_problem(problem, run: CalibrationRun):
 
 def _reweigh(problem, run: CalibrationRun, rep: RunReport, il: InfluenceLines) -> RunReport:
     """Method I (Eq. 3.58) on the run with the calibrated line; errors by Eq. 3.88."""
-    from bwim.estimators.static import SOLVERS, identify_static
+    from bwim.estimators.static import identify_static
     from bwim.scoring import weight_error_percent
 
-    solver = problem.identification.solver
-    est = identify_static(run_problem(problem, run), run.record(problem.sensor_positions),
-                          solver=solver if solver in SOLVERS else "ipopt", influence_lines=il)
+    est = identify_static(run_problem(problem, run), run.record(problem.sensor_positions), influence_lines=il)
     return replace(rep, estimated_axle_weights=np.asarray(est.axle_weights, dtype=float),
                    weight_errors_percent=weight_error_percent(est.axle_weights, run.axle_weights),
                    solver_status=est.solver_status)

@@ -16,8 +16,13 @@ and of the Hessian of the Lagrangian.
   in its sparse form (states as variables, a banded KKT system) and in its condensed form (states
   eliminated: the dense stacked system ``Z = Phi P``).  DP solves it without forming either.
 * ``mhe``: the window QP the estimator builds once and solves window after window (its own
-  :class:`bwim.estimators.mhe.WindowQP`, from the estimate's ``info["window_qp"]``): blocks of
+  :class:`bwim.estimators.mhe.WindowQP`, from the estimator's cache,
+  :func:`bwim.estimators.mhe.window_qp`, for the structure the estimate reports): blocks of
   variables and parameters, and the sparsity of its Hessian and constraint matrix.
+
+The options are the estimator's (:func:`bwim.estimators.settings.settings_for`): the problem's
+``[identification]`` table and the options given, an option the method does not take refused
+before anything is simulated or built.
 
 The record is the measurements file if given, else the problem simulated (vehicle or forces), else
 the problem's time grid over the crossing (geometry-only problems: sizes need no data).
@@ -219,17 +224,17 @@ def describe_casadi_solver(fn) -> tuple[list[Pattern], dict]:
 
 
 # ====================================================================== Method I
-def explain_static(problem, record, how="record", solver=None, influence_lines=None, **_) -> Explanation:
-    """The Method I NLP (Eq. 3.58) as the estimator builds it for ``record``."""
+def explain_static(problem, record, how="record", settings=None) -> Explanation:
+    """The Method I NLP (Eq. 3.58) as the estimator builds it for ``record`` with ``settings``
+    (:class:`~bwim.estimators.settings.StaticSettings`, default the problem's)."""
     from bwim.estimators import static
+    from bwim.estimators.settings import resolve
 
-    if solver is None:
-        solver = problem.identification.solver
-    if solver not in static.SOLVERS:
-        raise ValueError(f"explain: Method I solver must be one of {', '.join(static.SOLVERS)}, got {solver!r}")
-    data = static.prepare(problem, record, influence_lines)
+    settings = resolve("static", problem, settings)
+    solver = settings.solver
+    data = static.prepare(problem, record, settings)
     nt, k, n = data.influence_matrix.shape
-    fn, _, cached = static.build_solver(nt, k, n, solver)
+    fn, _, cached = static.build_solver(nt, k, n, solver, settings.qpsol, settings.solver_options)
     pats, sizes = describe_casadi_solver(fn)
     z = data.measured.ravel()
     a_max = float(np.max(np.abs(data.influence_matrix)))
@@ -260,7 +265,7 @@ def explain_static(problem, record, how="record", solver=None, influence_lines=N
                                  f"(identification.weight_cap), i.e. lbx = lower/s, ubx = upper/s"}],
         solver=f"casadi.nlpsol {fn.name()!r}, plugin {solver} ({fn.class_name()}); "
                f"{'taken from the estimator cache' if cached else 'built now and cached for the estimator'}",
-        options=static.solver_options(solver),
+        options=static.solver_options(solver, settings.qpsol, settings.solver_options),
         patterns=pats,
         notes=[f"a convex QP: the Hessian {2 * s * s:.3g} A^T B A / c is constant and dense ({n} x {n}); "
                "Ipopt is told so (hessian_constant) and converges in a few iterations",
@@ -271,15 +276,13 @@ def explain_static(problem, record, how="record", solver=None, influence_lines=N
 
 
 # ====================================================================== Method II (DP)
-def explain_dp(problem, record, how="record", usc=True, regularization=None, modes=None,
-               static_correction=None, load_position=None, **_) -> Explanation:
-    """The regularised least-squares problem DP (and DP+USC) solves for ``record``."""
+def explain_dp(problem, record, how="record", usc=True, settings=None) -> Explanation:
+    """The regularised least-squares problem DP (and DP+USC) solves for ``record`` with
+    ``settings`` (:class:`~bwim.estimators.settings.DPSettings`, default the problem's)."""
     from bwim.estimators import method_two
+    from bwim.estimators.settings import resolve
 
-    settings = method_two.method_two_settings(problem, regularization=regularization, modes=modes,
-                                              static_correction=static_correction,
-                                              load_position=load_position)
-    extra = method_two.identification_extra(problem)
+    settings = resolve("dp-usc" if usc else "dp", problem, settings)
     rm = method_two.record_model(problem, record, settings)   # the estimator's own model and stages
     stages, h = rm.stages, rm.h
     lam, modes = settings.regularization, settings.modes
@@ -376,7 +379,7 @@ def explain_dp(problem, record, how="record", usc=True, regularization=None, mod
                f"O(N n^3) = {N} x {ns}^3",
         options={"regularization": lam, "modes": int(modes), "static_correction": bool(static_correction),
                  "load_position": load_position, "usc": bool(usc),
-                 **({"usc_tolerance": extra.get("usc_tolerance", 1e-8)} if usc else {})},
+                 **({"usc_tolerance": settings.usc_tolerance} if usc else {})},
         patterns=[
             Pattern("Jacobian of the dynamics constraints", (rows_c, n_w), nnz_jac, blocks=jac_blocks,
                     note="sparse form, variables [X_1..X_N, P]: banded in time"),
@@ -394,16 +397,18 @@ def explain_dp(problem, record, how="record", usc=True, regularization=None, mod
 
 
 # ====================================================================== MHE
-def explain_mhe(problem, record, how="record", **options) -> Explanation:
-    """The window QP the moving-horizon estimator builds and solves for ``record``: its blocks of
-    variables and parameters, and the sparsity of its Hessian and constraint matrix, read from the
-    estimator's own problem (``Estimate.info["window_qp"]``, :class:`bwim.estimators.mhe.WindowQP`)."""
-    from bwim import api
+def explain_mhe(problem, record, how="record", settings=None) -> Explanation:
+    """The window QP the moving-horizon estimator builds and solves for ``record`` with
+    ``settings`` (:class:`~bwim.estimators.settings.MHESettings`, default the problem's): its blocks
+    of variables and parameters, and the sparsity of its Hessian and constraint matrix, read from
+    the estimator's own problem (:func:`bwim.estimators.mhe.window_qp` for the structure
+    ``Estimate.horizon`` reports, :class:`bwim.estimators.mhe.WindowQP`)."""
+    from bwim.estimators.mhe import identify_mhe, window_qp
 
-    est = api.identify(problem, record, method="mhe", **options)
-    info = est.info or {}
-    # the window problem the estimator built and solved (info["window_qp"], a WindowQP)
-    qp = info["window_qp"]
+    est = identify_mhe(problem, record, settings)
+    info = est.info
+    # the window problem the estimator built and solved: its cache holds it under the structure
+    qp, _ = window_qp(est.horizon.structure)
     ex = Explanation(method="mhe",
                      title=f"bwim explain: moving-horizon estimation, the problem of one window "
                            f"({info.get('window', '?')} samples, {info.get('formulation', '')} form), "
@@ -449,14 +454,19 @@ def explain_mhe(problem, record, how="record", **options) -> Explanation:
 # ====================================================================== entry points
 def explain(problem, record=None, method: str = "static", how: str = "record", **options) -> Explanation:
     """The :class:`Explanation` of ``method`` on ``problem`` (``record`` by default from
-    :func:`record_for`): the variables, parameters, objective and constraints the estimator
-    builds, and the solver; ``print()`` it for the text :func:`format_text` gives."""
+    :func:`record_for`) with the estimator's settings: the problem's, with ``options``
+    (:func:`bwim.estimators.settings.settings_for`, checked before the record is made): the
+    variables, parameters, objective and constraints the estimator builds, and the solver;
+    ``print()`` it for the text :func:`format_text` gives."""
+    from bwim.estimators.settings import settings_for
+
+    if method not in ("static", "dp", "dp-usc", "mhe"):
+        raise ValueError(f"explain: method must be static, dp, dp-usc or mhe, got {method!r}")
+    settings = settings_for(method, problem, **options)
     if record is None:
         record, how = record_for(problem)
     if method == "static":
-        return explain_static(problem, record, how, **options)
+        return explain_static(problem, record, how, settings)
     if method in ("dp", "dp-usc"):
-        return explain_dp(problem, record, how, usc=(method == "dp-usc"), **options)
-    if method == "mhe":
-        return explain_mhe(problem, record, how, **options)
-    raise ValueError(f"explain: method must be static, dp, dp-usc or mhe, got {method!r}")
+        return explain_dp(problem, record, how, usc=(method == "dp-usc"), settings=settings)
+    return explain_mhe(problem, record, how, settings)

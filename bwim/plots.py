@@ -65,34 +65,22 @@ def plot_record(record, out_dir) -> list[Path]:
     return paths
 
 
-def lambda_curve(info: dict) -> dict | None:
-    """The lambda-selection curve of an estimate's ``info``, if it has one.
+def lambda_curve(selection) -> dict | None:
+    """The lambda-selection curve of an estimate's :class:`~bwim.estimate.LambdaSelection`
+    (``estimate.lambda_selection``), if lambda was chosen over a grid.
 
-    Either ``info["lcurve"]``, a table with arrays ``lambda``, ``residual_norm`` and
-    ``solution_norm`` (and optionally ``gcv``), or the keys DP writes (``lambda_grid``,
-    ``residual_norms_Nm``, ``solution_norms_N``, ``gcv``, ``lambda_selection``).  Returns
-    ``{"lambda", "residual", "solution", "gcv" (or None), "selection", "chosen"}`` or None.
+    Returns ``{"lambda", "residual", "solution", "gcv", "selection" (the rule: "gcv" or "lcurve"),
+    "chosen"}`` (arrays over the grid; the chosen lambda) or None (no selection, a given lambda,
+    or fewer than two grid points).
     """
-    info = info or {}
-    lc = info.get("lcurve")
-    if isinstance(lc, dict) and all(k in lc for k in ("lambda", "residual_norm", "solution_norm")):
-        lam, res, sol, gcv = lc["lambda"], lc["residual_norm"], lc["solution_norm"], lc.get("gcv")
-        selection = str(info.get("lambda_selection", "lcurve"))
-    elif all(k in info for k in ("lambda_grid", "residual_norms_Nm", "solution_norms_N")):
-        lam, res, sol, gcv = (info["lambda_grid"], info["residual_norms_Nm"], info["solution_norms_N"],
-                              info.get("gcv"))
-        selection = str(info.get("lambda_selection", ""))
-    else:
+    if selection is None or selection.rule == "given" or len(selection.grid) < 2:
         return None
     import numpy as np
 
-    out = {"lambda": np.asarray(lam, float), "residual": np.asarray(res, float),
-           "solution": np.asarray(sol, float), "gcv": None if gcv is None else np.asarray(gcv, float),
-           "selection": selection, "chosen": info.get("lambda")}
-    n = out["lambda"].size
-    if n < 2 or out["residual"].size != n or out["solution"].size != n:
-        return None
-    return out
+    return {"lambda": np.asarray(selection.grid, float), "residual": np.asarray(selection.residual_norms, float),
+            "solution": np.asarray(selection.solution_norms, float),
+            "gcv": np.asarray(selection.gcv, float) if selection.gcv else None,
+            "selection": selection.rule, "chosen": selection.chosen}
 
 
 def plot_estimate_extras(out_dir, estimate, truth=None) -> list[Path]:
@@ -122,7 +110,7 @@ def plot_estimate_extras(out_dir, estimate, truth=None) -> list[Path]:
                      + " axle loads (dotted: weights, Eq. 3.87)")
         ax.legend(fontsize=8, ncol=2)
         _save(plt, fig, out_dir / "loads.png", paths)
-    curve = lambda_curve(estimate.info)
+    curve = lambda_curve(estimate.lambda_selection)
     if curve is not None and curve["selection"] == "lcurve":
         plt = _pyplot()
         fig, ax = plt.subplots(figsize=(5.5, 4.5))

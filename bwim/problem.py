@@ -116,43 +116,55 @@ class SimulationSettings:
             raise ValueError(f"simulation.backend must be 'casadi' or 'compiled', got {self.backend!r}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class IdentificationSettings:
-    """``[identification]``: estimator settings; every key optional.
+    """``[identification]``: the estimator settings the problem file gives, every key optional.
 
-    weight_cap : upper bound of each axle weight in Method I [N] (default 1e6).
-    solver : "ipopt" or "sqpmethod" (Method I).
-    mhe_solver : QP/NLP solver of the moving-horizon estimator ("qpoases", "osqp", "hpipm",
-        "ipopt"; default: bwim.estimators.mhe.DEFAULT_SOLVER).
-    regularization : lambda: a number, "gcv" or "lcurve" (Method II).
-    modes : modes kept in the state-space model (Method II); 0 keeps all FE DOFs.
-    window : samples in the moving horizon (MHE).
+    The keys are those of the methods' settings (:mod:`bwim.estimators.settings`:
+    :class:`~bwim.estimators.settings.StaticSettings`, ``DPSettings``, ``MHESettings``, where each
+    key's default, unit and meaning are written once); on construction an unknown key is a
+    ValueError naming it and listing the valid keys, and every value is checked as its method's
+    settings check it.  ``IdentificationSettings(weight_cap=3e5)`` or
+    ``IdentificationSettings({"weight_cap": 3e5})``; ``dataclasses.replace(ident, solver="sqpmethod")``
+    changes a key.  ``values``: the keys given; ``ident.<key>``: the value in effect (the given one,
+    else the default); :meth:`settings`: the settings of a method.  The settings an estimator runs
+    with, options included: :func:`bwim.estimators.settings.settings_for`.
     """
 
-    weight_cap: float = 1.0e6
-    solver: str = "ipopt"
-    regularization: float | str = "gcv"
-    modes: int = 0
-    window: int | None = None
-    mhe_solver: str | None = None
-    extra: dict = field(default_factory=dict)
+    values: dict
 
-    def __post_init__(self):
-        check_positive("identification.weight_cap", self.weight_cap)
-        if isinstance(self.regularization, str):
-            if self.regularization not in ("gcv", "lcurve"):
-                raise ValueError(f"identification.regularization must be a number, 'gcv' or "
-                                 f"'lcurve', got {self.regularization!r}")
-        else:
-            check_positive("identification.regularization", self.regularization)
-        if not _is_int(self.modes) or self.modes < 0:
-            raise ValueError(f"identification.modes must be a non-negative integer, got {self.modes!r}")
-        if self.window is not None and (not _is_int(self.window) or self.window < 1):
-            raise ValueError(f"identification.window must be a positive integer, got {self.window!r}")
-        if not isinstance(self.solver, str):
-            raise ValueError(f"identification.solver must be a string, got {self.solver!r}")
-        if self.mhe_solver is not None and not isinstance(self.mhe_solver, str):
-            raise ValueError(f"identification.mhe_solver must be a string, got {self.mhe_solver!r}")
+    def __init__(self, values: dict | None = None, **keys):
+        from types import MappingProxyType
+
+        from bwim.estimators.settings import check_table
+
+        given = {**dict(values or {}), **keys}
+        object.__setattr__(self, "values", MappingProxyType(given))
+        object.__setattr__(self, "_by_class", check_table(given))
+
+    def settings(self, method: str):
+        """The settings of ``method`` ("static", "dp", "dp-usc", "mhe") the table gives."""
+        from bwim.estimators.settings import settings_class
+
+        return self._by_class[settings_class(method)]
+
+    def __getattr__(self, name):
+        # only the settings keys; everything else (and the dunders pickle asks for) is absent
+        by_class = self.__dict__.get("_by_class")
+        if by_class is not None and not name.startswith("_"):
+            from bwim.estimators.settings import toml_keys
+
+            for cls, settings in by_class.items():
+                field_name = toml_keys(cls).get(name)
+                if field_name is not None:
+                    return getattr(settings, field_name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __repr__(self) -> str:
+        return f"IdentificationSettings({dict(self.values)!r})"
+
+    def __reduce__(self):
+        return (type(self), (dict(self.values),))
 
 
 PASSAGE_KINDS = ("vehicle", "forces", "geometry")
@@ -422,9 +434,7 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     _no_leftovers(sim, "simulation")
 
     ident = _section(data, "identification", required=False)
-    known = {f.name for f in fields(IdentificationSettings)} - {"extra"}
-    identification = IdentificationSettings(
-        **{k: ident.pop(k) for k in list(ident) if k in known}, extra=ident)
+    identification = IdentificationSettings(ident)
 
     _no_leftovers(data, "problem file top level")
     return Problem(bridge=bridge, sensor_positions=sensors, passages=passages, road=road,

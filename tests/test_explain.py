@@ -105,16 +105,25 @@ def test_dp_sizes_are_those_the_dp_solves(method, modes):
 
 def test_mhe_explanation_names_the_blocks_of_the_window_problem_it_solved():
     rec = crossing_record(P3, [60e3, 95e3, 95e3], rate=100.0)
-    ex = explain.explain(P3, rec, "mhe", regularization=1e-2)
-    assert ex.variables and all(v["size"] >= 0 for v in ex.variables)
-    solvers = [p for p in ex.patterns if p.name.startswith(("Hessian", "constraint matrix", "Jacobian"))]
-    assert solvers
-    # the blocks add up to the solver's decision variables
-    hess = [p for p in ex.patterns if p.name.startswith("Hessian")][0]
-    assert sum(v["size"] for v in ex.variables) == hess.shape[0]
-    qp = ex.window_solver                  # the estimator's own window problem (info["window_qp"])
-    assert hess.shape[0] == qp.n_x
-    assert qp.solver.is_a("Conic") or qp.solver.is_a("Nlpsol")
+    W = 30
+    ex = explain.explain(P3, rec, "mhe", regularization=1e-2, window=W)
+    # sizes from the problem alone: 3 axles, 3 sensors, all FE DOFs of 30 elements with 2 supports
+    # in modal coordinates (n = 2 n_dof states); osqp's condensed window: variables [c; P]
+    a, k = P3.n_axles, len(P3.sensor_positions)
+    n = 2 * (2 * (P3.bridge.elements + 1) - 2)
+    assert (a, k, n) == (3, 3, 120)
+    assert ex.sizes() == {"c": a, "P": a * W}
+    params = {p["name"]: p["size"] for p in ex.parameters}
+    assert {q: params[q] for q in ("Q", "z", "G", "D", "m", "xhat", "L", "rho", "Psi", "A", "b")} == {
+        "Q": k * n, "z": k * W, "G": n * W * a, "D": k * W * a, "m": a * W, "xhat": n, "L": n * n,
+        "rho": 1, "Psi": n * a, "A": a * a, "b": a}
+    assert 0 < params["F"] <= 2 * n                       # modal F: four diagonal blocks
+    assert {o["name"]: o["size"] for o in ex.objective} == {"misfit": W * k, "penalty": W * a, "arrival": n}
+    hess = ex.pattern("Hessian H")
+    assert hess.shape == (a + a * W, a + a * W)
+    assert ex.pattern("constraint matrix A").shape == (0, a + a * W)
+    qp = ex.window_solver                  # the estimator's own window problem (its cache)
+    assert qp.solver.is_a("Conic") and qp.solver.sparsity_in("h").shape == hess.shape
 
 
 def test_pattern_text_marks_the_nonzeros():

@@ -9,7 +9,7 @@ import pytest
 
 import bwim
 from bwim import api, cli, io
-from bwim.estimate import Estimate
+from bwim.estimate import Estimate, SolverReport
 from bwim.influence import closed_form_values
 
 PROBLEMS = Path(__file__).resolve().parent.parent / "problems"
@@ -146,11 +146,11 @@ def test_loads_and_info_of_a_load_method_are_written(tmp_path, monkeypatch):
 
     def fake_identify(problem, record, method="static", **options):
         seen.update(method=method, options=options)
-        return Estimate(method=method, axle_weights=loads.mean(axis=0), solver="riccati",
-                        solver_status="ok", iterations=3, time_s=0.01, t=record.t, loads=loads,
-                        fitted_moments=record.measured_moments,
-                        info={"lambda": np.float64(3e-9), "usc_iterations": 4, "curve": np.arange(3),
-                              "solver": "not this one", "model": object()})
+        return Estimate(method=method, axle_weights=loads.mean(axis=0),
+                        solver_report=SolverReport("riccati", "ok", True, 3, 0.01), time_s=0.01,
+                        t=record.t, loads=loads, fitted_moments=record.measured_moments,
+                        details={"lambda": np.float64(3e-9), "usc_iterations": 4, "curve": np.arange(3),
+                                 "solver": "not this one", "model": object()})
 
     monkeypatch.setattr(api, "identify", fake_identify)
     meas = write_measurements(tmp_path / "m.csv", t, m)

@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import bwim
 from bwim import cli
-from bwim.estimate import Estimate
 from bwim.plots import lambda_curve, plot_estimate_extras
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,17 +70,42 @@ def test_dp_plots_loads_against_truth_and_the_lambda_curve(tmp_path, lam, curve)
     assert not (out / other).exists()
 
 
-def test_an_lcurve_table_in_info_is_plotted(tmp_path):
-    # the data contract with the estimators: info["lcurve"] = {lambda, residual_norm, solution_norm}
-    lam = np.logspace(-4, 2, 13)
-    res, sol = 1e3 * (1 + lam), 1e5 / (1 + 10 * lam)
-    est = Estimate(method="mhe", axle_weights=np.array([1.0, 2.0]), solver="x", solver_status="ok",
-                   iterations=1, time_s=0.0,
-                   info={"lcurve": {"lambda": lam, "residual_norm": res, "solution_norm": sol},
-                         "lambda_selection": "lcurve", "lambda": lam[6]})
-    curve = lambda_curve(est.info)
-    np.testing.assert_array_equal(curve["lambda"], lam)
-    assert curve["chosen"] == lam[6]
+def test_the_lcurve_an_estimator_chose_on_is_the_one_plotted(tmp_path):
+    # the real path: DP+USC's own lambda selection, against the L-curve recomputed point by point
+    from bwim.estimators import dp as D
+    from bwim.estimators.method_two import record_model
+    from bwim.estimators.settings import settings_for
+
+    path, sim = simulate(tmp_path)
+    problem = bwim.load_problem(path)
+    record = bwim.read_measurements(sim / "measurements.csv", problem)
+    grid = np.logspace(-5, 1, 7)
+    est = D.identify_dp(problem, record, usc=True, regularization="lcurve", lambda_grid=grid, modes=6)
+    settings = settings_for("dp-usc", problem, modes=6)
+    rm = record_model(problem, record, settings)
+    points = [D.evaluate_lambda(rm.model, rm.stages, rm.z, lam, usc_fixed_point=True) for lam in grid]
+    residual = [p.residual_norm for p in points]
+    solution = [p.solution_norm for p in points]
+    curve = lambda_curve(est.lambda_selection)
+    np.testing.assert_array_equal(curve["lambda"], grid)
+    np.testing.assert_allclose(curve["residual"], residual, rtol=1e-12)
+    np.testing.assert_allclose(curve["solution"], solution, rtol=1e-12)
+    assert curve["selection"] == "lcurve"
+    assert curve["chosen"] == D.lcurve_corner(grid, residual, solution)[0] == est.info["lambda"]
     paths = plot_estimate_extras(tmp_path, est)
-    assert paths == [tmp_path / "lcurve.png"] and paths[0].stat().st_size > 1000
-    assert lambda_curve({"lambda": 1.0}) is None
+    assert tmp_path / "lcurve.png" in paths and (tmp_path / "lcurve.png").stat().st_size > 1000
+    assert not (tmp_path / "gcv.png").exists()
+    fixed = D.identify_dp(problem, record, usc=True, regularization=1e-3, modes=6)
+    assert lambda_curve(fixed.lambda_selection) is None      # a given lambda has no curve
+
+
+def test_mhe_with_gcv_plots_the_gcv_curve(tmp_path):
+    # the MHE chooses lambda as DP does (on the whole record): its GCV curve is plotted too
+    problem, sim = simulate(tmp_path)
+    out = tmp_path / "id"
+    assert cli.main(["identify", str(problem), "--measurements", str(sim / "measurements.csv"),
+                     "--truth", str(sim / "truth.csv"), "--method", "mhe", "--lambda", "gcv",
+                     "--modes", "6", "--plot", "--out", str(out)]) == 0
+    for name in ("fit.png", "loads.png", "gcv.png"):
+        assert (out / name).stat().st_size > 1000, name
+    assert not (out / "lcurve.png").exists()

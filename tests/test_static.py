@@ -197,9 +197,9 @@ def _bad_inputs():
 
 
 def test_problem_solver_that_is_not_a_method_one_solver_is_named():
-    problem = replace(REF, identification=replace(REF.identification, solver="hpipm"))
+    # refused as the [identification] table is read, before any identification
     with pytest.raises(ValueError, match="identification.solver = 'hpipm' is not a Method I solver"):
-        identify_static(problem, synthetic(REF, [1e5, 1e5])[0])
+        replace(REF, identification=replace(REF.identification, solver="hpipm"))
     est = identify_static(replace(REF, identification=replace(REF.identification, solver="sqpmethod")),
                           synthetic(REF, [1e5, 1e5])[0])
     assert est.solver == "sqpmethod"

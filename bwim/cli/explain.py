@@ -26,19 +26,15 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     """Run ``bwim explain`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
+    from bwim.cli.identify import estimator_options
+    from bwim.estimators.settings import settings_for
     from bwim.explain import explain, format_text, record_for
     from bwim.problem import load_problem
 
     problem = load_problem(args.problem)
+    opts = estimator_options(args)              # the flags given, as for bwim identify
+    settings_for(args.method, problem, **opts)  # refuse one the method does not take, first
     record, how = record_for(problem, args.measurements)
-    opts = {k: getattr(args, k) for k in ("solver", "modes", "window") if getattr(args, k, None) is not None}
-    if args.method != "static":
-        opts.pop("solver", None) if args.method in ("dp", "dp-usc") else None
-    if args.method in ("dp", "dp-usc"):
-        opts.pop("window", None)
-    if args.method == "static":
-        opts.pop("modes", None)
-        opts.pop("window", None)
     ex = explain(problem, record, args.method, how, **opts)
     sys.stdout.write(format_text(ex))
     if args.plot:

@@ -2,31 +2,30 @@
 
 Outputs in ``--out DIR``:
 
-* ``summary.json``: ``method``, ``solver``, ``solver_status``, ``iterations``, ``time_s``,
-  ``axle_weights_N`` (front first), ``gross_weight_N``; with ``--truth`` also
-  ``true_axle_weights_N`` and ``weight_errors_percent`` (Eq. 3.88: one per axle, then gross), and,
-  for methods that identify loads, ``load_errors_percent`` (Eq. 3.86).  Every JSON-serialisable
-  entry of the estimate's ``info`` is added (without overriding the keys above).
+* ``summary.json``: :meth:`bwim.estimate.Estimate.to_dict` (``method``, ``solver``,
+  ``solver_status``, ``solver_success``, ``iterations``, ``time_s``, ``axle_weights_N`` (front
+  first), ``gross_weight_N``, then the estimate's reports and details), with the run's files;
+  with ``--truth`` also ``true_axle_weights_N`` and ``weight_errors_percent`` (Eq. 3.88: one
+  per axle, then gross), and, for methods that identify loads, ``load_errors_percent`` (Eq. 3.86).
 * ``fit.csv``: ``t``, the measured ``M_j`` and the fitted ``Mfit_j`` [N m].
 * ``loads.csv``: ``t``, ``P_1..P_n`` [N], when the method identifies time-varying loads.
 
 The same path as the Python API: :func:`bwim.io.read_measurements` then
 :func:`bwim.api.identify`.  Only the options given on the command line are passed on, so each
-method's own defaults (and the problem's ``[identification]`` table) apply otherwise.
+method's own defaults (and the problem's ``[identification]`` table) apply otherwise; they are
+resolved (:func:`bwim.estimators.settings.settings_for`) before the measurements are read, so an
+option that does not apply to the method is refused first.
 """
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 
-# command-line attribute -> estimator keyword; None values are not passed on
+# command-line attribute -> settings field (bwim.estimators.settings); None values are not passed on
 _OPTIONS = {"solver": "solver", "influence_lines": "influence_lines",
             "regularization": "regularization", "modes": "modes", "window": "window"}
-_CORE_KEYS = ("method", "solver", "solver_status", "iterations", "time_s", "axle_weights_N",
-              "gross_weight_N")
 
 
 def estimator_options(args) -> dict:
@@ -48,39 +47,16 @@ def estimator_options(args) -> dict:
     return out
 
 
-def _jsonable(value):
-    """``value`` as plain JSON types, or raise TypeError."""
-    if isinstance(value, np.ndarray):
-        value = value.tolist()
-    elif isinstance(value, np.generic):
-        value = value.item()
-    elif isinstance(value, Path):
-        value = str(value)
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    json.dumps(value, allow_nan=False)
-    return value
-
-
 def summary_dict(estimate, extra: dict | None = None) -> dict:
-    """summary.json's content: the core keys, ``extra``, then the serialisable ``info`` entries."""
-    out = {"method": estimate.method, "solver": estimate.solver,
-           "solver_status": estimate.solver_status, "iterations": int(estimate.iterations),
-           "time_s": float(estimate.time_s),
-           "axle_weights_N": np.asarray(estimate.axle_weights, dtype=float).tolist(),
-           "gross_weight_N": estimate.gross_weight}
+    """summary.json's content: the estimate's core keys, ``extra``, then the rest of
+    :meth:`~bwim.estimate.Estimate.to_dict` (which does not override ``extra``)."""
+    from bwim.estimate import SUMMARY_KEYS
+
+    full = estimate.to_dict()
+    out = {k: full[k] for k in SUMMARY_KEYS}
     out.update(extra or {})
-    for key, value in (estimate.info or {}).items():
-        if key in out:
-            continue
-        try:
-            out[str(key)] = _jsonable(value)
-        except (TypeError, ValueError):
-            pass  # not serialisable (a Function, an object): left out of the summary
+    for key, value in full.items():
+        out.setdefault(key, value)
     return out
 
 
@@ -111,14 +87,17 @@ def run(args) -> int:
     from bwim.scoring import estimate_load_errors, group_report, on_times, true_axle_weights
     from bwim.scoring import weight_error_percent
     from bwim.problem import load_problem
+    from bwim.estimators.settings import settings_for
 
     problem = load_problem(args.problem)
+    options = estimator_options(args)
+    settings_for(args.method, problem, **options)     # refuse a bad option before reading any data
     record = read_measurements(args.measurements, problem)
     truth = read_truth(args.truth, problem) if getattr(args, "truth", None) else None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
-    estimate = api.identify(problem, record, method=args.method, **estimator_options(args))
+    estimate = api.identify(problem, record, method=args.method, **options)
 
     extra = {"problem": str(args.problem), "measurements": str(args.measurements),
              "samples": record.n_samples, "sampling_rate_Hz": record.sampling_rate}

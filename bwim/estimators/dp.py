@@ -52,11 +52,11 @@ import numpy as np
 import scipy.linalg
 from scipy.interpolate import CubicSpline
 
-from bwim.estimate import Estimate, SolveError
+from bwim.estimate import Estimate, LambdaSelection, SolveError, SolverReport, USCReport
 from bwim.model.statespace import Stages, StateSpaceModel, loads_at_samples
 from bwim.threads import single_threaded
-from bwim.estimators.method_two import (DEFAULT_LAMBDA_GRID, MethodTwoSettings, identification_extra,
-                         method_two_settings, record_model)
+from bwim.estimators.method_two import record_model
+from bwim.estimators.settings import USC_ACCELERATIONS, DPSettings, MethodTwoSettings, resolve
 
 
 
@@ -309,8 +309,9 @@ def _flat(loads, active):
 
 
 @single_threaded
-def updated_static_component(dp: TikhonovDP, moments, x0=None, tolerance: float = 1e-8, max_iterations: int = 500,
-        initial=None, acceleration: str = "anderson"):
+def updated_static_component(dp: TikhonovDP, moments, x0=None, tolerance: float = DPSettings.usc_tolerance,
+        max_iterations: int = DPSettings.usc_max_iterations, initial=None,
+        acceleration: str = DPSettings.usc_acceleration):
     """Regularisation with the updated static component (Figure 3.7, steps 1-8).
 
     Parameters
@@ -319,7 +320,8 @@ def updated_static_component(dp: TikhonovDP, moments, x0=None, tolerance: float 
         The recursion for the model and lambda.
     moments : (N, k) Z [N m].
     x0 : scaled initial state (default zero).
-    tolerance : convergence on delta = ||P_k - P_{k-1}|| / ||P_k|| (step 8).
+    tolerance : convergence on delta = ||P_k - P_{k-1}|| / ||P_k|| (step 8); defaults:
+        :class:`~bwim.estimators.settings.DPSettings`.
     max_iterations : iterations of steps 3-8 before giving up.
     initial : (N, a) loads of step 1, if already computed (plain DP with the same lambda).
     acceleration : "anderson" or "none".
@@ -335,7 +337,7 @@ def updated_static_component(dp: TikhonovDP, moments, x0=None, tolerance: float 
     loads, fitted : as :meth:`TikhonovDP.solve`.
     report : dict with ``iterations``, ``delta`` (final), ``deltas`` (history), ``converged``.
     """
-    if acceleration not in ("anderson", "none"):
+    if acceleration not in USC_ACCELERATIONS:
         raise ValueError(f"usc acceleration must be 'anderson' or 'none', got {acceleration!r}")
     if isinstance(max_iterations, bool) or int(max_iterations) != max_iterations or max_iterations < 1:
         raise ValueError(f"usc_max_iterations must be a positive integer, got {max_iterations!r}")
@@ -597,80 +599,72 @@ def harmonic_prior_covariance(forces, times, axle) -> np.ndarray:
 
 # ====================================================================== the estimator
 def select_lambda(model: StateSpaceModel, stages: Stages, moments, settings: MethodTwoSettings,
-                  usc_fixed_point: bool) -> tuple[float, dict]:
+                  usc_fixed_point: bool) -> LambdaSelection:
     """The lambda of ``settings.regularization``: as given, or chosen over ``settings.lambda_grid``
     by GCV (its minimum) or the L-curve (its corner), each lambda by :func:`evaluate_lambda` on the
-    whole record (USC's fixed point when ``usc_fixed_point``).  Returns lambda and the ``info``
-    entries that report the choice (grid, GCV values, norms, traces, time)."""
+    whole record (USC's fixed point when ``usc_fixed_point``), with the report of the choice (grid,
+    GCV values, norms, traces, time)."""
     t0 = time.perf_counter()
     rule = settings.regularization
     if not isinstance(rule, str):
-        return float(rule), {"lambda_selection": "given", "lambda_selection_time_s": 0.0}
-    grid = settings.lambda_grid
+        return LambdaSelection(rule="given", chosen=float(rule), time_s=0.0)
+    grid = np.asarray(settings.lambda_grid, dtype=float)
     points = [evaluate_lambda(model, stages, moments, lam, usc_fixed_point=usc_fixed_point) for lam in grid]
     if rule == "gcv":
         lam = points[int(np.argmin([p.gcv for p in points]))].lam
     else:
         lam, _ = lcurve_corner(grid, [p.residual_norm for p in points], [p.solution_norm for p in points])
-    return float(lam), {"lambda_selection": rule, "lambda_grid": grid.tolist(),
-                        "gcv": [p.gcv for p in points],
-                        "residual_norms_Nm": [p.residual_norm for p in points],
-                        "solution_norms_N": [p.solution_norm for p in points],
-                        "influence_traces": [p.trace for p in points],
-                        "lambda_selection_time_s": time.perf_counter() - t0}
+    return LambdaSelection(rule=rule, chosen=float(lam), grid=tuple(grid.tolist()),
+                           gcv=tuple(p.gcv for p in points),
+                           residual_norms=tuple(p.residual_norm for p in points),
+                           solution_norms=tuple(p.solution_norm for p in points),
+                           traces=tuple(p.trace for p in points), time_s=time.perf_counter() - t0)
 
 
 @single_threaded
-def identify_dp(problem, record, usc: bool = True, regularization=None, modes=None,
-                lambda_grid=None, usc_tolerance: float | None = None,
-                usc_max_iterations: int | None = None, static_correction: bool | None = None,
-                load_position: str | None = None, usc_acceleration: str | None = None,
-                coordinates: str | None = None, **unused) -> Estimate:
+def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None = None, **options) -> Estimate:
     """Identify time-varying axle loads by DP (and USC) from a record's measured moments.
 
     Parameters
     ----------
     problem : Problem
         Bridge, sensors, axle geometry, speed and entry time (axle positions
-        ``x_i(t) = v (t - entry_time) - offset_i``).
+        ``x_i(t) = v (t - entry_time) - offset_i``), and its ``[identification]`` settings.
     record : Record
         ``t`` [s] (uniformly sampled) and ``measured_moments`` (N, k) [N m].
     usc : bool
         True: DP+USC (Figure 3.7); False: plain Tikhonov DP (Eqs. 3.76-3.85).
-    regularization : float, "gcv" or "lcurve", optional
-        Dimensionless lambda (:meth:`StateSpaceModel.load_penalty`); default
-        ``problem.identification.regularization``.
-    modes : int, optional
-        0: all FE DOFs; m: first m modes.  Default ``problem.identification.modes``.
-    coordinates : "modal" (default) or "nodal", optional
-        With ``modes = 0``: all FE DOFs as all n_dof modes (an exact change of basis; F is four
-        diagonal blocks and the DP's products cost O(n^2) instead of O(n^3)) or as the nodal
-        ``[R; R']``.  Same answers to round-off; also ``identification.coordinates``.
-    lambda_grid : sequence of float, optional
-        Grid for "gcv"/"lcurve" (default :data:`DEFAULT_LAMBDA_GRID`, or
-        ``identification.lambda_grid``).
-    usc_tolerance, usc_max_iterations : optional
-        Step 8's tolerance on delta (default 1e-8) and the iteration cap (default 500);
-        also ``identification.usc_tolerance`` / ``usc_max_iterations``.
-    usc_acceleration : "anderson" (default) or "none" (the plain iteration of Figure 3.7); see
-        :func:`usc`.
-    static_correction : bool, optional
-        Modal model: static flexibility of the discarded modes in the feedthrough (default True).
-    load_position : "midpoint" or "start", optional
-        Where the load held over [t_j, t_{j+1}) acts: at the axle positions at t_j + h/2
-        (default) or at t_j.  Measured on ``problems/two_moving_forces.toml`` at 200 Hz, "start"
-        puts the load v h/2 behind where it is (0.1 m at 40 m/s): the model's moments are then
-        1.1 % off the forward model's instead of 0.23 %, and the front/rear split of the static
-        weights ~5 % off instead of < 0.5 %.  Either way ``P_j`` stands for the load over
-        [t_j, t_{j+1}); ``loads`` gives the force at t_j from it (:func:`loads_at_samples`).
+    settings : DPSettings, optional
+        Default: the problem's (:func:`bwim.estimators.settings.settings_for`).
+    **options
+        Fields of :class:`~bwim.estimators.settings.DPSettings` in place of the settings' values:
+
+        * ``regularization``: the dimensionless lambda (:meth:`StateSpaceModel.load_penalty`), or
+          "gcv" / "lcurve" over ``lambda_grid``;
+        * ``modes``: 0, all FE DOFs; m, the first m modes;
+        * ``coordinates``: with ``modes = 0``, all FE DOFs as all n_dof modes ("modal": an exact
+          change of basis; F is four diagonal blocks and the DP's products cost O(n^2) instead
+          of O(n^3)) or as the nodal ``[R; R']``; same answers to round-off;
+        * ``usc_tolerance``, ``usc_max_iterations``, ``usc_acceleration``: step 8's tolerance on
+          delta, the iteration cap, and "anderson" or "none" (the plain iteration of Figure 3.7),
+          see :func:`updated_static_component`;
+        * ``static_correction``: modal model, static flexibility of the discarded modes in the
+          feedthrough;
+        * ``load_position``: where the load held over [t_j, t_{j+1}) acts: at the axle positions
+          at t_j + h/2 ("midpoint") or at t_j ("start").  Measured on
+          ``problems/two_moving_forces.toml`` at 200 Hz, "start" puts the load v h/2 behind where
+          it is (0.1 m at 40 m/s): the model's moments are then 1.1 % off the forward model's
+          instead of 0.23 %, and the front/rear split of the static weights ~5 % off instead of
+          < 0.5 %.  Either way ``P_j`` stands for the load over [t_j, t_{j+1}); ``loads`` gives
+          the force at t_j from it (:func:`loads_at_samples`).
 
     Returns
     -------
     Estimate
         ``loads`` (N, a) [N] at the record's sample times (:func:`bwim.model.statespace.loads_at_samples`
         of the interval loads P_j; NaN while axle i is off the span), ``axle_weights`` by
-        Eq. 3.87 of the P_j, ``fitted_moments``, and ``info`` with ``lambda``,
-        ``lambda_selection``, ``rho_m2``, ``usc_iterations``, ``usc_delta``, ``modes``, ...
+        Eq. 3.87 of the P_j, ``fitted_moments``, the ``lambda_selection`` and (DP+USC) ``usc``
+        reports, and ``details`` with ``rho_m2``, ``modes``, ``n_states``, ...
 
     Raises
     ------
@@ -680,27 +674,14 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
         USC did not converge within ``usc_max_iterations``.
     """
     t_start = time.perf_counter()
-    settings = method_two_settings(problem, regularization=regularization, modes=modes,
-                                   lambda_grid=lambda_grid, static_correction=static_correction,
-                                   load_position=load_position, coordinates=coordinates,
-                                   unused=unused, method="dp/dp-usc")
-    extra = identification_extra(problem)
-    tol = float(usc_tolerance if usc_tolerance is not None else extra.get("usc_tolerance", 1e-8))
-    if not (math.isfinite(tol) and tol > 0):
-        raise ValueError(f"identification.usc_tolerance must be a positive number, got {tol!r}")
-    max_it = usc_max_iterations if usc_max_iterations is not None else extra.get("usc_max_iterations", 500)
-    if isinstance(max_it, bool) or int(max_it) != max_it or max_it < 1:
-        raise ValueError(f"identification.usc_max_iterations must be a positive integer, got {max_it!r}")
-    max_it = int(max_it)
-    acceleration = usc_acceleration if usc_acceleration is not None else extra.get("usc_acceleration", "anderson")
-    if acceleration not in ("anderson", "none"):
-        raise ValueError(f"identification.usc_acceleration must be 'anderson' or 'none', got {acceleration!r}")
+    settings = resolve("dp-usc" if usc else "dp", problem, settings, options)
+    tol, max_it = settings.usc_tolerance, settings.usc_max_iterations
 
     rm = record_model(problem, record, settings)
     model, stages, t, z = rm.model, rm.stages, rm.t, rm.z
-    info = rm.info(settings)
-    lam, selection = select_lambda(model, stages, z, settings, usc_fixed_point=usc)
-    info.update(selection)
+    details = rm.info(settings)
+    selection = select_lambda(model, stages, z, settings, usc_fixed_point=usc)
+    lam = selection.chosen
 
     t_solve = time.perf_counter()
     rho = model.load_penalty(lam)
@@ -708,25 +689,24 @@ def identify_dp(problem, record, usc: bool = True, regularization=None, modes=No
     loads, fitted, _ = dp.solve(z)
     iterations = 1
     status = "solved"
+    report = None
     if usc:
         loads, fitted, rep = updated_static_component(dp, z, tolerance=tol, max_iterations=max_it, initial=loads,
-                                                      acceleration=acceleration)
+                                                      acceleration=settings.usc_acceleration)
         iterations = rep["iterations"]
-        info.update({"usc_iterations": rep["iterations"], "usc_delta": rep["delta"],
-                     "usc_converged": rep["converged"], "usc_tolerance": tol,
-                     "usc_acceleration": acceleration})
+        report = USCReport(iterations=rep["iterations"], delta=rep["delta"], converged=rep["converged"],
+                           tolerance=tol, acceleration=settings.usc_acceleration, deltas=tuple(rep["deltas"]))
         if not rep["converged"]:
             raise SolveError(f"DP+USC: delta = {rep['delta']:.3g} after {iterations} iterations "
                              f"(tolerance {tol:g}) at lambda = {lam:g}", "max_iterations")
         status = "converged"
     solve_time = time.perf_counter() - t_solve
     weights = axle_means(loads, stages.active)
-    info.update({"lambda": float(lam), "rho_m2": float(rho), "solve_time_s": solve_time,
-                 "samples_on_span": stages.active.sum(axis=0).tolist()})
-    return Estimate(method="dp-usc" if usc else "dp", axle_weights=weights, solver="dp-riccati",
-                    solver_status=status, iterations=iterations,
+    details.update({"rho_m2": float(rho), "solve_time_s": solve_time,
+                    "samples_on_span": stages.active.sum(axis=0).tolist()})
+    return Estimate(method="dp-usc" if usc else "dp", axle_weights=weights,
+                    solver_report=SolverReport(name="dp-riccati", status=status, success=True,
+                                               iterations=iterations, time_s=solve_time),
                     time_s=time.perf_counter() - t_start, t=t,
                     loads=loads_at_samples(loads, stages.active), interval_loads=loads,
-                    fitted_moments=fitted, info=info)
-
-
+                    fitted_moments=fitted, lambda_selection=selection, usc=report, details=details)

@@ -52,7 +52,7 @@ load of sample j has seen at least ``W - step`` samples after it.  Loads are NaN
 off the span.  Axle weights (Eq. 3.87): with the static component, ``c`` of the last window --
 the time average of every load as estimated from all the samples (at the optimum ``c`` is the
 mean of the loads it regularises; with the exact prior and no bounds it equals DP+USC's weights to
-round-off); the average of the emitted, lagged loads is ``info["emitted_load_means_N"]``.  Plain
+round-off); the average of the emitted, lagged loads is ``details["emitted_load_means_N"]``.  Plain
 Tikhonov has no ``c``: its weights are the average of the emitted loads.  Why not the emitted
 loads for USC too: they are lagged estimates, early ones made before most of the crossing was
 seen, and with bounds their average is biased upward (negative excursions clipped, none of the
@@ -96,7 +96,7 @@ it is percent-level wrong), ``qpoases`` (condensed: a dense active-set method), 
 from __future__ import annotations
 
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import os
 import sys
@@ -106,30 +106,30 @@ import numpy as np
 import scipy.linalg
 
 from bwim.cache import StructureCache
-from bwim.estimate import Estimate, SolveError
+from bwim.estimate import Estimate, HorizonReport, SolveError, SolverReport
 from bwim.model.statespace import Stages, loads_at_samples, uniform_record
 from bwim.threads import single_threaded_blas
 from bwim.estimators.dp import axle_means, select_lambda
-from bwim.estimators.method_two import check_bool, identification_extra, method_two_settings, record_model
+from bwim.estimators.method_two import record_model
 from bwim.estimators.options import freeze_options, merge_options
+from bwim.estimators import settings as _settings
+from bwim.estimators.settings import MHESettings, resolve
 
-SUPPORTED_SOLVERS = ("hpipm", "osqp", "qpoases", "ipopt")
+SUPPORTED_SOLVERS = _settings.MHE_SOLVERS
 """Solvers whose window solutions agree with a dense least-squares solve to 1e-6 (tested)."""
 
-FORMULATIONS = ("condensed", "banded")
-REGULARIZATIONS = ("usc", "tikhonov")
+FORMULATIONS = _settings.MHE_FORMULATIONS
+REGULARIZATIONS = _settings.MHE_REGULARIZATIONS
 
-_SOLVER_FORMULATIONS = {"hpipm": ("banded",), "osqp": ("condensed",), "qpoases": ("condensed",),
-                        "ipopt": FORMULATIONS}
+_SOLVER_FORMULATIONS = _settings.MHE_SOLVER_FORMULATIONS
 """Formulations each solver supports (verified to 1e-6).  Not listed: osqp on the banded form
 (with active bounds it hit 100000 ADMM iterations without reaching eps 1e-10, and unbounded it
 was only 5e-10-close), hpipm on the condensed form (its plugin needs the OCP stage structure),
 qpoases on the banded form (a dense active-set method on thousands of variables)."""
-DEFAULT_FORMULATION = {"hpipm": "banded", "osqp": "condensed", "qpoases": "condensed",
-                       "ipopt": "condensed"}
+DEFAULT_FORMULATION = _settings.MHE_DEFAULT_FORMULATION
 """Formulation used when none is given (measured fastest on the reference record, see module doc)."""
 
-DEFAULT_SOLVER = "osqp"
+DEFAULT_SOLVER = _settings.MHE_DEFAULT_SOLVER
 """MHE solver when neither ``solver=`` nor ``identification.mhe_solver`` names one: the fastest
 on the 120-state reference record at 200 Hz with the default window and step
 (scripts/compare_solvers_mhe.py measures a window's QP data and solve): osqp, ahead of Ipopt and
@@ -1097,18 +1097,12 @@ def _samples(name: str, value, h: float, minimum: int) -> int:
 
 
 # ====================================================================== public entry point
-def identify_mhe(problem, record, regularization=None, window=None, solver=None, step=None,
-                 modes=None, mhe_regularization=None, arrival_cost=None, nonnegative=None,
-                 load_cap=None, rate_penalty=None, formulation=None, solver_options=None,
-                 lambda_grid=None, static_correction=None, load_position=None, coordinates=None,
-                 **unused) -> Estimate:
+def identify_mhe(problem, record, settings: MHESettings | None = None, **options) -> Estimate:
     """Identify time-varying axle loads by moving-horizon estimation (module docstring).
 
-    Options not given come from the problem's ``[identification]`` table (``window``,
-    ``regularization``, ``modes``, ``mhe_solver``, and in ``extra``: ``mhe_step``,
-    ``mhe_regularization``, ``arrival_cost``, ``nonnegative``, ``load_cap``, ``rate_penalty``,
-    ``mhe_formulation``, ``lambda_grid``, ``static_correction``, ``load_position``,
-    ``coordinates``), then the defaults below.
+    The settings (:class:`~bwim.estimators.settings.MHESettings`) are ``settings``, else the
+    problem's ``[identification]`` table's, with ``options`` (field names) in place of their
+    values (:func:`bwim.estimators.settings.settings_for`).
 
     Parameters
     ----------
@@ -1116,6 +1110,8 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         Bridge, sensors and axle geometry (positions ``x_i(t)`` from the problem).
     record : Record
         ``t`` [s] (uniform) and ``measured_moments`` (N, k) [N m].
+    settings : MHESettings, optional
+        Default: the problem's.  The fields, also as ``options``:
     regularization : float, "gcv" or "lcurve"
         Dimensionless lambda, the same semantics as DP (``rho = lambda k g^2``).  "gcv" and
         "lcurve" choose it as DP does, by :func:`bwim.estimators.dp.evaluate_lambda` over the lambda
@@ -1151,14 +1147,14 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
     Estimate
         ``method="mhe"``, ``loads`` (N, a) [N] (NaN off the span), ``axle_weights`` [N] by
         Eq. 3.87 (with USC: ``c`` of the last window, module docstring "Outputs"),
-        ``fitted_moments`` [N m], ``solver_status`` ("solved" when every window succeeded) and
-        ``info`` with ``window``, ``step``, ``windows``, ``window_statuses`` (the solver's status
-        of each window) and ``window_status_counts``, ``window_solve_time_median_s``,
-        ``window_solve_time_max_s`` (the CasADi call: QP data and solve),
-        ``real_time_factor`` (processing time of all windows / record duration; the one-time
-        build is ``build_time_s``), ``window_iterations`` (-1 where the solver does not say;
-        ``iterations`` then counts window solves), ``lambda``, ``solver``, ``formulation``,
-        ``static_component_N``, ...
+        ``fitted_moments`` [N m], ``solver_status`` ("solved" when every window succeeded),
+        ``horizon`` (:class:`~bwim.estimate.HorizonReport`: the window, the step, each window's
+        status in the solver's words, its solve time (the CasADi call: QP data and solve) and
+        iterations (-1 where the solver does not say; ``iterations`` then counts window
+        solves), the real-time factor (processing time of all windows / record duration; the
+        one-time build is ``build_time_s``) and the structure of the window problem),
+        ``lambda_selection``, and ``details`` with ``solver``, ``formulation``,
+        ``static_component_N``, ``emitted_load_means_N``, ...
 
     Raises
     ------
@@ -1168,113 +1164,68 @@ def identify_mhe(problem, record, regularization=None, window=None, solver=None,
         A window's solver failed.
     """
     t_start = time.perf_counter()
-    settings = method_two_settings(problem, regularization=regularization, modes=modes,
-                                   lambda_grid=lambda_grid, static_correction=static_correction,
-                                   load_position=load_position, coordinates=coordinates,
-                                   unused=unused, method="mhe")
-    ident = problem.identification
-    extra = identification_extra(problem)
-    if solver is None:
-        solver = getattr(ident, "mhe_solver", None) or extra.get("mhe_solver") or DEFAULT_SOLVER
-    solver = _check_solver(solver)
-    if formulation is None:
-        formulation = extra.get("mhe_formulation")
-    formulation = _check_formulation(solver, formulation)
-    if mhe_regularization is None:
-        mhe_regularization = extra.get("mhe_regularization", "usc")
-    if mhe_regularization not in REGULARIZATIONS:
-        raise ValueError(f"identification.mhe_regularization must be one of {REGULARIZATIONS}, "
-                         f"got {mhe_regularization!r}")
-    arrival_cost = check_bool("arrival_cost", extra.get("arrival_cost", True) if arrival_cost is None
-                              else arrival_cost)
-    nonnegative = check_bool("nonnegative", extra.get("nonnegative", False) if nonnegative is None
-                             else nonnegative)
-    if load_cap is None:
-        load_cap = extra.get("load_cap")
-    if load_cap is not None:
-        if isinstance(load_cap, bool) or not isinstance(load_cap, (int, float)) or not (
-                math.isfinite(load_cap) and load_cap > 0):
-            raise ValueError(f"identification.load_cap must be a positive number [N], got {load_cap!r}")
-    lower, upper = _check_bounds(0.0 if nonnegative else -np.inf,
-                                 np.inf if load_cap is None else load_cap)
-    if rate_penalty is None:
-        rate_penalty = extra.get("rate_penalty", 0.0)
-    if isinstance(rate_penalty, bool) or not isinstance(rate_penalty, (int, float)) or not (
-            math.isfinite(rate_penalty) and rate_penalty >= 0):
-        raise ValueError(f"identification.rate_penalty must be a non-negative number, got {rate_penalty!r}")
-    if solver_options is not None and not isinstance(solver_options, dict):
-        raise ValueError(f"identification.solver_options must be a table, got {solver_options!r}")
+    settings = resolve("mhe", problem, settings, options)
+    solver = _check_solver(settings.solver)                  # available in this CasADi build
+    formulation = settings.formulation_used
+    mhe_regularization = settings.mhe_regularization
+    lower = 0.0 if settings.nonnegative else -np.inf
+    upper = np.inf if settings.load_cap is None else settings.load_cap
 
     t, z, h = uniform_record(problem, record)
     N = t.size
+    window = settings.window
     if window is None:
-        window = ident.window if ident.window is not None else f"{DEFAULT_WINDOW_S} s"
-        if isinstance(window, str):
-            window = min(_samples("window", window, h, 10), DEFAULT_WINDOW_MAX, N)
+        window = min(_samples("window", f"{DEFAULT_WINDOW_S} s", h, 10), DEFAULT_WINDOW_MAX, N)
     W = _check_window(_samples("window", window, h, 2), N)
-    if step is None:
-        step = extra.get("mhe_step", max(1, W // DEFAULT_STEP_FRACTION))
+    step = settings.step if settings.step is not None else max(1, W // DEFAULT_STEP_FRACTION)
     s = _check_step(_samples("mhe_step", step, h, 1), W)
 
     rm = record_model(problem, record, settings, samples=(t, z, h))
     model, stages = rm.model, rm.stages
-    info = rm.info(settings)
+    details = rm.info(settings)
     usc = mhe_regularization == "usc"
-    lam, selection = select_lambda(model, stages, z, settings, usc_fixed_point=usc)
-    if isinstance(settings.regularization, str):
-        selection["lambda_selection"] += " (DP's, on the whole record)"
-    info.update(selection)
+    selection = select_lambda(model, stages, z, settings, usc_fixed_point=usc)
+    if selection.rule != "given":
+        selection = replace(selection, note="DP's, on the whole record")
+    lam = selection.chosen
     rho = model.load_penalty(lam)
 
     est = MovingHorizonEstimator(stages, rho, model.moment_scale, W, step=s,
-                                 regularization=mhe_regularization, arrival=bool(arrival_cost),
-                                 lower=lower, upper=upper, rate_penalty=float(rate_penalty),
+                                 regularization=mhe_regularization, arrival=settings.arrival_cost,
+                                 lower=lower, upper=upper, rate_penalty=settings.rate_penalty,
                                  solver=solver, formulation=formulation,
-                                 solver_overrides=solver_options)
+                                 solver_overrides=settings.solver_options)
     res = est.run(z)
-    duration = N * h
-    processing = float(np.sum(res.window_times))
-    counts = {}
-    for stt in res.statuses:
-        counts[stt] = counts.get(stt, 0) + 1
     emitted = axle_means(np.where(stages.active, res.loads, 0.0), stages.active)
     # Eq. 3.87: USC's static component is the time average of the loads as estimated from every
     # sample (the fixed-point property c = mean P); the average of the emitted, lagged loads is
-    # in info.  Plain Tikhonov has no c: the emitted loads' average.
+    # in the details.  Plain Tikhonov has no c: the emitted loads' average.
     weights = res.static_component if usc else emitted
-    info.update({
-        "lambda": float(lam), "rho_m2": float(rho), "mhe_regularization": mhe_regularization,
-        "window": W, "window_s": W * h, "step": s, "windows": int(res.window_starts.size),
-        "solver": solver, "formulation": formulation, "arrival_cost": bool(arrival_cost),
+    horizon = HorizonReport(
+        window=W, window_s=W * h, step=s, starts=tuple(int(v) for v in res.window_starts),
+        statuses=tuple(res.statuses), iterations=tuple(int(i) for i in res.iterations),
+        solve_times_s=tuple(res.solve_times.tolist()), window_times_s=tuple(res.window_times.tolist()),
+        record_duration_s=N * h, build_time_s=res.build_time, build_cached=res.cache_hit,
+        structure=res.structure)
+    details.update({
+        "rho_m2": float(rho), "mhe_regularization": mhe_regularization,
+        "solver": solver, "formulation": formulation, "arrival_cost": bool(settings.arrival_cost),
         "load_bounds_N": [None if not math.isfinite(lower) else lower,
                           None if not math.isfinite(upper) else upper],
-        "rate_penalty": float(rate_penalty),
-        "window_statuses": list(res.statuses),
-        "window_status_counts": counts,
-        "window_solve_time_median_s": float(np.median(res.solve_times)),
-        "window_solve_time_max_s": float(np.max(res.solve_times)),
-        "window_time_median_s": float(np.median(res.window_times)),
-        "processing_time_s": processing, "record_duration_s": duration,
-        "real_time_factor": processing / duration,
-        "build_time_s": res.build_time, "build_cached": res.cache_hit,
+        "rate_penalty": float(settings.rate_penalty),
         "static_component_N": res.static_component.tolist(),
         "weights_from": "static component c of the last window (Eq. 3.87 of the whole-record "
                         "estimate)" if usc else "Eq. 3.87 of the emitted loads",
         "emitted_load_means_N": emitted.tolist(),
-        "window_solve_times_s": res.solve_times.tolist(),
         "samples_on_span": stages.active.sum(axis=0).tolist(),
         "load_scale_N": res.info["load_scale_N"],
-        # the built window problem itself (not serialisable: summary.json leaves it out), for
-        # `bwim explain --method mhe` and for users who want its CasADi solver or sparsity
-        "window_qp": res.window_qp,
     })
-    its = [int(i) for i in res.iterations]
-    known = all(i >= 0 for i in its)
-    info["window_iterations"] = its
-    info["iterations_counted"] = ("solver iterations over all windows" if known else
-                                  "window solves (the solver does not report its iterations)")
-    return Estimate(method="mhe", axle_weights=weights, solver=solver, solver_status="solved",
-                    iterations=int(np.sum(its)) if known else len(its),
+    its = horizon.iterations
+    report = SolverReport(name=solver, status="solved", success=True,
+                          iterations=int(np.sum(its)) if horizon.iterations_known else len(its),
+                          time_s=float(np.sum(res.solve_times)))
+    return Estimate(method="mhe", axle_weights=weights, solver_report=report,
                     time_s=time.perf_counter() - t_start, t=t,
                     loads=loads_at_samples(res.loads, stages.active), interval_loads=res.loads,
-                    fitted_moments=res.fitted, info=info)
+                    fitted_moments=res.fitted, lambda_selection=selection, horizon=horizon,
+                    details=details)

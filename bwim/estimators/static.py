@@ -36,11 +36,10 @@ import time
 import numpy as np
 
 from bwim.cache import StructureCache
-from bwim.estimate import Estimate, SolveError
+from bwim.estimate import Estimate, SolveError, SolverReport
 from bwim.validation import check_finite_array
 from bwim.estimators.options import freeze_options, merge_options
-
-SOLVERS = ("ipopt", "sqpmethod")
+from bwim.estimators.settings import STATIC_SOLVERS as SOLVERS, StaticSettings, resolve
 
 _IPOPT_OPTIONS = {
     "print_time": False,
@@ -139,13 +138,16 @@ def _bounds(bounds, n: int, cap: float) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def prepare(problem, record, influence_lines=None, weights=None, bounds=None) -> StaticProblemData:
-    """Check the inputs and assemble the data of Eq. 3.58; raises ValueError before any solve.
+def prepare(problem, record, settings: StaticSettings | None = None) -> StaticProblemData:
+    """Check the record against the problem and ``settings`` (default: the problem's), and assemble
+    the data of Eq. 3.58; raises ValueError before any solve.
 
-    ``influence_lines``: see :func:`bwim.influence.resolve` (default: from the FE beam).
+    ``settings.influence_lines``: see :func:`bwim.influence.resolve` (default: from the FE beam).
     """
     from bwim import influence
 
+    if settings is None:
+        settings = resolve("static", problem)
     t = check_finite_array("record.t", record.t)
     z = check_finite_array("record.measured_moments", record.measured_moments)
     k = len(problem.sensor_positions)
@@ -156,7 +158,7 @@ def prepare(problem, record, influence_lines=None, weights=None, bounds=None) ->
                          f"samples and the problem's {k} sensors, got {z.shape}")
     if np.any(np.diff(t) <= 0):
         raise ValueError("record.t must increase strictly")
-    il = influence.resolve(problem, influence_lines)
+    il = influence.resolve(problem, settings.influence_lines)
     x = problem.axle_positions(t)            # every axle of the event, x_i(t) = v (t - t_entry) - offset_i
     on_span = (x >= 0) & (x <= problem.bridge.span)
     never = np.flatnonzero(~on_span.any(axis=0))
@@ -165,9 +167,9 @@ def prepare(problem, record, influence_lines=None, weights=None, bounds=None) ->
                          f"(the event is on the bridge at t = {problem.time_on_bridge[0]:g}.."
                          f"{problem.time_on_bridge[1]:g} s), so its weight cannot be identified")
     a = il(x).transpose(0, 2, 1)  # (NT, k, n)
-    lo, hi = _bounds(bounds, problem.n_axles, problem.identification.weight_cap)
+    lo, hi = _bounds(settings.bounds, problem.n_axles, settings.weight_cap)
     return StaticProblemData(t=t, axle_positions=x, influence_matrix=a, measured=z,
-                             weights=_weight_matrix(weights, k), lower=lo, upper=hi,
+                             weights=_weight_matrix(settings.weights, k), lower=lo, upper=hi,
                              influence_source=il.source)
 
 
@@ -241,56 +243,48 @@ def weight_correlation(influence_matrix, weights) -> np.ndarray:
     return cov / np.outer(d, d)
 
 
-def identify_static(problem, record, solver: str | None = None, influence_lines=None, weights=None,
-                    bounds=None, qpsol: str = "qrqp", solver_options: dict | None = None) -> Estimate:
+def identify_static(problem, record, settings: StaticSettings | None = None, **options) -> Estimate:
     """Identify constant axle weights by Method I (Eqs. 3.56-3.59).
 
     Parameters
     ----------
     problem : bwim.problem.Problem
-        Bridge, sensors and ``passages`` (speed, entry time, axle offsets); ``identification.weight_cap``
-        [N] is the default upper bound and ``identification.solver`` the default solver.
+        Bridge, sensors and ``passages`` (speed, entry time, axle offsets), and its
+        ``[identification]`` settings.
     record : bwim.record.Record
         ``t`` [s] and ``measured_moments`` (NT, k) [N m]; any sampling rate.
-    solver : {"ipopt", "sqpmethod"}, optional
-        NLP solver (default: the problem's).
-    influence_lines : InfluenceLines, "fe", "closed-form" or a CSV path, optional
-        Default: from the problem's FE beam (equal to Eq. 3.56 for a simply supported span).
-    weights : (k, k) array or (k,) diagonal, optional
-        B of Eq. 3.58, symmetric positive definite; identity by default.
-    bounds : (lower, upper), optional
-        Each a number or one value an axle [N]; default ``(0, weight_cap)``.
-    qpsol : str
-        QP solver inside sqpmethod: "qrqp" (default, active set, exact in one SQP step) or
-        "osqp" (inexact QP answers, corrected by more SQP iterations).
-    solver_options : dict, optional
-        Extra nlpsol options, merged over the quiet defaults.
+    settings : StaticSettings, optional
+        Default: the problem's (:func:`bwim.estimators.settings.settings_for`).
+    **options
+        Fields of :class:`~bwim.estimators.settings.StaticSettings` in place of the settings'
+        values: ``solver`` ("ipopt" or "sqpmethod"), ``influence_lines`` (InfluenceLines, "fe",
+        "closed-form" or a CSV path; default from the FE beam, equal to Eq. 3.56 for a simply
+        supported span), ``weights`` (B of Eq. 3.58, (k, k) or its diagonal; identity by
+        default), ``bounds`` ((lower, upper), each a number or one value an axle [N]; default
+        ``(0, weight_cap)``), ``weight_cap`` [N], ``qpsol`` (the QP solver inside sqpmethod:
+        "qrqp", active set, exact in one SQP step, or "osqp", inexact QP answers corrected by
+        more SQP iterations), ``solver_options`` (nlpsol options over the quiet defaults).
 
     Returns
     -------
     Estimate
-        ``method="static"``, ``axle_weights`` [N] front first, the solver's status, iterations and
-        solve time [s], ``fitted_moments`` = A(t) N [N m]; ``info`` holds the objective value
-        ``E`` [N^2 m^2], the build time, whether the solver came from the cache, the active
-        bounds and the influence lines' source.
+        ``method="static"``, ``axle_weights`` [N] front first, the solver's report (status,
+        iterations, solve time [s]), ``fitted_moments`` = A(t) N [N m]; ``details`` holds the
+        objective value ``E`` [N^2 m^2], the build time, whether the solver came from the cache,
+        the active bounds, the influence lines' source and the weights' error correlation.
 
     Raises
     ------
     ValueError
-        Bad input, before any solve.
+        Bad settings or input, before any solve.
     SolveError
         The solver did not succeed; carries its return status.
     """
-    if solver is None:
-        solver = problem.identification.solver
-        if solver not in SOLVERS:
-            raise ValueError(f"identification.solver = {solver!r} is not a Method I solver; use "
-                             f"{' or '.join(SOLVERS)} (or pass solver=...)")
-    if solver not in SOLVERS:
-        raise ValueError(f"solver must be one of {', '.join(SOLVERS)} for Method I, got {solver!r}")
-    data = prepare(problem, record, influence_lines, weights, bounds)
+    settings = resolve("static", problem, settings, options)
+    solver, qpsol = settings.solver, settings.qpsol
+    data = prepare(problem, record, settings)
     nt, k, n = data.influence_matrix.shape
-    fn, build_time, cached = build_solver(nt, k, n, solver, qpsol, solver_options)
+    fn, build_time, cached = build_solver(nt, k, n, solver, qpsol, settings.solver_options)
 
     z = data.measured.ravel()                                  # sample-major: Z_t stacked
     a = data.influence_matrix.reshape(nt * k, n)               # rows (t, j)
@@ -319,10 +313,11 @@ def identify_static(problem, record, solver: str | None = None, influence_lines=
               for w, lo, hi in zip(weights_n, data.lower, data.upper)]
     return Estimate(
         method="static", axle_weights=weights_n,
-        solver=solver,
-        solver_status=status, iterations=iterations, time_s=solve_time,
+        solver_report=SolverReport(name=solver, status=status, success=True, iterations=iterations,
+                                   time_s=solve_time),
+        time_s=solve_time,
         t=data.t, loads=None, fitted_moments=fitted,
-        info={"objective": float(sol["f"]) * c, "build_time_s": build_time, "solver_cached": cached,
-              "active_bounds": active, "influence_lines": data.influence_source,
-              "weight_correlation": correlation,
-              **({"qpsol": qpsol} if solver == "sqpmethod" else {})})
+        details={"objective": float(sol["f"]) * c, "build_time_s": build_time, "solver_cached": cached,
+                 "active_bounds": active, "influence_lines": data.influence_source,
+                 "weight_correlation": correlation,
+                 **({"qpsol": qpsol} if solver == "sqpmethod" else {})})

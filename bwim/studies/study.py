@@ -12,8 +12,9 @@ A study file (TOML) names a base problem and says what varies::
     test_conditions = "RII"       # r1, r2, RI, RII (bwim.studies.cost323.TEST_CONDITIONS)
     environment = "I"             # I, II, III
 
-    [[methods]]                   # one table a method; every key but label and method is passed
-    method = "static"             # to bwim.api.identify (solver, regularization, modes, window...)
+    [[methods]]                   # one table a method; every key but label and method is an
+    method = "static"             # option of bwim.api.identify: a field of the method's settings
+                                  # (bwim.estimators.settings: solver, regularization, modes, ...)
     solver = "ipopt"
     [[methods]]
     label = "dp-usc-gcv"          # optional; default: method, or method-solver
@@ -220,6 +221,7 @@ def _digest(data: dict) -> str:
 
 def _method_specs(entries) -> tuple[MethodSpec, ...]:
     from bwim.api import METHODS
+    from bwim.estimators.settings import settings_for
 
     if not isinstance(entries, list) or not entries:
         raise ValueError("study: give at least one [[methods]] table (method = \"static\", ...)")
@@ -240,10 +242,10 @@ def _method_specs(entries) -> tuple[MethodSpec, ...]:
         if label in labels:
             raise ValueError(f"{where}.label {label!r} is used twice; give each method a label")
         labels.add(label)
-        if "solver" in e and not isinstance(e["solver"], str):
-            raise ValueError(f"{where}.solver must be a string, got {e['solver']!r}")
-        if method == "static" and e.get("solver", "ipopt") not in ("ipopt", "sqpmethod"):
-            raise ValueError(f"{where}.solver must be ipopt or sqpmethod for Method I, got {e['solver']!r}")
+        try:
+            settings_for(method, None, **e)      # the options apply to the method and are valid
+        except ValueError as exc:
+            raise type(exc)(f"{where}: {exc}") from None
         out.append(MethodSpec(label, method, e))
     return tuple(out)
 

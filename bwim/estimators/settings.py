@@ -1,0 +1,447 @@
+"""The settings of each estimator: one frozen, validated dataclass a method, the one place of every
+default, unit and check.
+
+* :class:`StaticSettings`: Method I (chapter section 3.4.1, Eqs. 3.56-3.59).
+* :class:`MethodTwoSettings`: what DP, DP+USC and the MHE share (section 3.4.2): the
+  regularisation and the state-space model over the record; :class:`DPSettings` adds the updated
+  static component's iteration (Figure 3.7), :class:`MHESettings` the moving horizon.
+
+Every field is reachable in three ways, resolved by :func:`settings_for`: the problem file's
+``[identification]`` table (under the field's TOML key, :func:`toml_keys`, mostly its name), a
+keyword option of :func:`bwim.identify` / the estimators (the field's name; it overrides the
+table), and for some fields a ``bwim identify`` / ``bwim explain`` flag (:mod:`bwim.cli.identify`).  A key that
+is not a setting of the method is a :class:`SettingKeyError` naming it, the method and the keys that
+do apply, raised before anything is built; so is an ``[identification]`` key no method has.
+
+An option given as None is not given (the table's value, else the default, applies).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+import copy
+import difflib
+import math
+from pathlib import Path
+
+import numpy as np
+
+from bwim.influence import InfluenceLines
+from bwim.model.statespace import LOAD_POSITIONS
+from bwim.validation import check_finite, check_finite_array, check_nonnegative, check_positive
+
+# ====================================================================== vocabularies
+STATIC_SOLVERS = ("ipopt", "sqpmethod")
+"""Method I's NLP solvers: Ipopt, or CasADi's SQP with a QP solver inside (``qpsol``)."""
+
+DEFAULT_LAMBDA_GRID = tuple(float(v) for v in np.logspace(-6, 2, 25))
+"""Default lambda grid for "gcv" and "lcurve" (dimensionless lambda, 3 points a decade)."""
+
+LAMBDA_RULES = ("gcv", "lcurve")
+COORDINATES = ("modal", "nodal")
+USC_ACCELERATIONS = ("anderson", "none")
+
+MHE_SOLVERS = ("hpipm", "osqp", "qpoases", "ipopt")
+"""Solvers whose MHE window solutions agree with a dense least-squares solve to 1e-6 (tested)."""
+
+MHE_FORMULATIONS = ("condensed", "banded")
+MHE_REGULARIZATIONS = ("usc", "tikhonov")
+
+MHE_SOLVER_FORMULATIONS = {"hpipm": ("banded",), "osqp": ("condensed",), "qpoases": ("condensed",),
+                           "ipopt": MHE_FORMULATIONS}
+"""Formulations each MHE solver supports (verified to 1e-6).  Not listed: osqp on the banded form
+(with active bounds it did not reach eps 1e-10 within 100000 ADMM iterations), hpipm on the
+condensed form (its plugin needs the OCP stage structure), qpoases on the banded form (a dense
+active-set method on thousands of variables)."""
+
+MHE_DEFAULT_FORMULATION = {"hpipm": "banded", "osqp": "condensed", "qpoases": "condensed",
+                           "ipopt": "condensed"}
+"""Formulation used when none is given: the fastest measured on the reference record
+(scripts/compare_solvers_mhe.py; :mod:`bwim.estimators.mhe`)."""
+
+MHE_DEFAULT_SOLVER = "osqp"
+"""MHE solver when none is given: the fastest on the 120-state reference record
+(scripts/compare_solvers_mhe.py)."""
+
+
+class SettingKeyError(ValueError):
+    """A key or option that is not a setting of the method (or of any method, in a problem file)."""
+
+
+def _setting(default, unit: str = "", toml: str | None = None):
+    """A settings field: its default, its unit and, if it differs from the name, its TOML key."""
+    return field(default=default, metadata={"unit": unit, "toml": toml})
+
+
+# ====================================================================== checks
+def _is_whole(value) -> bool:
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, (int, np.integer)):
+        return True
+    return isinstance(value, float) and value.is_integer()
+
+
+def check_bool(name: str, value) -> bool:
+    """True or false; a ValueError naming ``identification.<name>`` otherwise."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ValueError(f"identification.{name} must be true or false, got {value!r}")
+
+
+def check_choice(name: str, value, choices) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"identification.{name} must be one of {', '.join(map(repr, choices))}, "
+                         f"got {value!r}")
+    return value
+
+
+def check_lambda(value) -> float | str:
+    """A positive lambda, or "gcv" / "lcurve"; a ValueError naming the field otherwise."""
+    wrong = (f"identification.regularization (lambda) must be a positive number, 'gcv' or 'lcurve', "
+             f"got {value!r}")
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in LAMBDA_RULES:
+            return v
+        value = v
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(wrong)
+    try:
+        lam = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(wrong) from None
+    if not (math.isfinite(lam) and lam > 0):
+        raise ValueError(f"identification.regularization (lambda) must be a positive number, got {value!r}")
+    return lam
+
+
+def check_lambda_grid(value) -> tuple[float, ...]:
+    """At least 5 positive, finite lambdas, sorted."""
+    try:
+        grid = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        grid = np.zeros(0)
+    if grid.ndim != 1 or grid.size < 5 or not np.all(np.isfinite(grid)) or np.any(grid <= 0):
+        raise ValueError(f"identification.lambda_grid must be at least 5 positive numbers, got {value!r}")
+    return tuple(float(v) for v in np.sort(grid))
+
+
+def check_samples(name: str, value, minimum: int) -> int | str:
+    """A whole number of samples >= ``minimum``, or seconds as a string like "0.25 s"."""
+    if isinstance(value, str):
+        v = value.strip().lower()
+        try:
+            sec = float(v[:-1]) if v.endswith("s") else None
+        except ValueError:
+            sec = None
+        if sec is None:
+            raise ValueError(f"identification.{name} must be samples or seconds like '0.25 s', got {value!r}")
+        if not (math.isfinite(sec) and sec > 0):
+            raise ValueError(f"identification.{name} must be positive, got {value!r}")
+        return value
+    if not _is_whole(value):
+        raise ValueError(f"identification.{name} must be an integer number of samples, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"identification.{name} must be at least {minimum} sample{'s' * (minimum > 1)}, "
+                         f"got {int(value)}")
+    return int(value)
+
+
+def _check_options(name: str, value):
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise ValueError(f"identification.{name} must be a table, got {value!r}")
+    return copy.deepcopy(value)        # the settings own their copy
+
+
+def _set(obj, name, value):
+    object.__setattr__(obj, name, value)
+
+
+# ====================================================================== Method I
+@dataclass(frozen=True)
+class StaticSettings:
+    """Method I (Eqs. 3.56-3.59): constant axle weights by a bound-constrained least squares.
+
+    Attributes
+    ----------
+    solver : "ipopt" (default) or "sqpmethod" (CasADi's SQP, the chapter's fmincon, Eq. 3.59).
+    weight_cap : upper bound of each axle weight when ``bounds`` is not given [N] (default 1e6).
+    bounds : (lower, upper), each a number or one value an axle [N]; default ``(0, weight_cap)``.
+    influence_lines : None or "fe" (the FE beam's, default), "closed-form" (Eq. 3.56), a CSV path
+        (relative paths: from the problem file's folder when the problem file gives it, else the
+        current folder) or an :class:`~bwim.influence.InfluenceLines`.
+    weights : B of Eq. 3.58, (k, k) symmetric positive definite or its k diagonal entries;
+        default the identity.  Its size and definiteness are checked against the record's sensors.
+    qpsol : QP solver inside sqpmethod: "qrqp" (default, active set) or another CasADi conic.
+    solver_options : nlpsol options merged over the quiet, tight defaults
+        (:func:`bwim.estimators.static.solver_options`).
+    """
+
+    solver: str = _setting("ipopt")
+    weight_cap: float = _setting(1.0e6, "N")
+    bounds: tuple | None = _setting(None, "N")
+    influence_lines: object = _setting(None)
+    weights: tuple | None = _setting(None)
+    qpsol: str = _setting("qrqp")
+    solver_options: dict | None = _setting(None)
+
+    def __post_init__(self):
+        if not isinstance(self.solver, str) or self.solver not in STATIC_SOLVERS:
+            raise ValueError(f"identification.solver = {self.solver!r} is not a Method I solver; the solver "
+                             f"must be one of {', '.join(STATIC_SOLVERS)} (the MHE's is identification.mhe_solver)")
+        _set(self, "weight_cap", check_positive("identification.weight_cap", self.weight_cap))
+        if self.bounds is not None:
+            _set(self, "bounds", _check_bounds_pair(self.bounds))
+        il = self.influence_lines
+        if not (il is None or isinstance(il, (str, Path, InfluenceLines))):
+            raise ValueError(f"identification.influence_lines must be None, 'fe', 'closed-form', a CSV path "
+                             f"or InfluenceLines, got {il!r}")
+        if self.weights is not None:
+            b = check_finite_array("identification.weights (B)", self.weights)
+            if b.ndim not in (1, 2):
+                raise ValueError(f"identification.weights (B) must be a matrix or its diagonal, got {self.weights!r}")
+            _set(self, "weights", tuple(map(tuple, b.tolist())) if b.ndim == 2 else tuple(b.tolist()))
+        if not isinstance(self.qpsol, str) or not self.qpsol:
+            raise ValueError(f"identification.qpsol must be the name of a CasADi QP solver, got {self.qpsol!r}")
+        _set(self, "solver_options", _check_options("solver_options", self.solver_options))
+
+
+def _check_bounds_pair(bounds):
+    try:
+        lower, upper = bounds
+    except (TypeError, ValueError):
+        raise ValueError(f"identification.bounds must be a pair (lower, upper) of numbers or of one "
+                         f"value an axle [N], got {bounds!r}") from None
+    out = []
+    for name, b in (("lower", lower), ("upper", upper)):
+        try:
+            arr = np.asarray(b, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"identification.bounds: {name} must be a number or one number an axle "
+                             f"[N], got {b!r}") from None
+        if arr.ndim > 1 or isinstance(b, (str, bool)) or np.any(np.isnan(arr)):
+            raise ValueError(f"identification.bounds: {name} must be a number or one number an axle "
+                             f"[N], not NaN, got {b!r}")
+        out.append(float(arr) if arr.ndim == 0 else tuple(arr.tolist()))
+    return tuple(out)
+
+
+# ====================================================================== Method II
+@dataclass(frozen=True)
+class MethodTwoSettings:
+    """What DP, DP+USC and the MHE share (section 3.4.2).
+
+    Attributes
+    ----------
+    regularization : the dimensionless lambda (:meth:`~bwim.model.statespace.StateSpaceModel.load_penalty`,
+        ``rho = lambda k g^2``), or "gcv" (default) / "lcurve" to choose it over ``lambda_grid``.
+    lambda_grid : the lambdas "gcv" and "lcurve" choose from, at least 5 (default
+        :data:`DEFAULT_LAMBDA_GRID`), kept sorted.
+    modes : 0 (default) for all FE DOFs, m for the first m modes.
+    static_correction : with a modal model, the static flexibility of the discarded modes in D_j
+        (default true).
+    load_position : "midpoint" (default) or "start": where the load held over [t_j, t_{j+1}) acts
+        (:func:`bwim.model.statespace.record_stages`).
+    coordinates : "modal" (default) or "nodal", for ``modes = 0``.
+    """
+
+    regularization: float | str = _setting("gcv")
+    lambda_grid: tuple = field(default=DEFAULT_LAMBDA_GRID, repr=False, metadata={"unit": "", "toml": None})
+    modes: int = _setting(0)
+    static_correction: bool = _setting(True)
+    load_position: str = _setting("midpoint")
+    coordinates: str = _setting("modal")
+
+    def __post_init__(self):
+        _set(self, "regularization", check_lambda(self.regularization))
+        _set(self, "lambda_grid", check_lambda_grid(self.lambda_grid))
+        if not _is_whole(self.modes) or self.modes < 0:
+            raise ValueError(f"identification.modes must be a non-negative integer, got {self.modes!r}")
+        _set(self, "modes", int(self.modes))
+        _set(self, "static_correction", check_bool("static_correction", self.static_correction))
+        check_choice("load_position", self.load_position, LOAD_POSITIONS)
+        check_choice("coordinates", self.coordinates, COORDINATES)
+
+
+@dataclass(frozen=True)
+class DPSettings(MethodTwoSettings):
+    """DP and DP+USC (Eqs. 3.72-3.88, Figure 3.7): the shared Method II settings and USC's iteration.
+
+    Attributes
+    ----------
+    usc_tolerance : step 8's tolerance on delta = ||P_k - P_(k-1)|| / ||P_k|| (default 1e-8).
+    usc_max_iterations : iterations of steps 3-8 before giving up (default 500).
+    usc_acceleration : "anderson" (default) or "none" (the plain iteration of Figure 3.7), see
+        :func:`bwim.estimators.dp.updated_static_component`.
+    """
+
+    usc_tolerance: float = _setting(1e-8)
+    usc_max_iterations: int = _setting(500)
+    usc_acceleration: str = _setting("anderson")
+
+    def __post_init__(self):
+        super().__post_init__()
+        _set(self, "usc_tolerance", check_positive("identification.usc_tolerance", self.usc_tolerance))
+        if not _is_whole(self.usc_max_iterations) or self.usc_max_iterations < 1:
+            raise ValueError(f"identification.usc_max_iterations must be a positive integer, "
+                             f"got {self.usc_max_iterations!r}")
+        _set(self, "usc_max_iterations", int(self.usc_max_iterations))
+        check_choice("usc_acceleration", self.usc_acceleration, USC_ACCELERATIONS)
+
+
+@dataclass(frozen=True)
+class MHESettings(MethodTwoSettings):
+    """The moving-horizon estimator (:mod:`bwim.estimators.mhe`): the shared Method II settings and
+    the horizon's.
+
+    Attributes
+    ----------
+    window : W, samples in the horizon (at least 2), or seconds as "0.25 s"; default None:
+        :data:`bwim.estimators.mhe.DEFAULT_WINDOW_S`, at most
+        :data:`~bwim.estimators.mhe.DEFAULT_WINDOW_MAX` samples.  At most the record's length.
+    step : samples (or seconds) between window solves, TOML ``mhe_step``; default None: W / 5
+        (:data:`~bwim.estimators.mhe.DEFAULT_STEP_FRACTION`), at least 1.  At most W.
+    solver : :data:`MHE_SOLVERS`, TOML ``mhe_solver`` (default :data:`MHE_DEFAULT_SOLVER`).
+    mhe_regularization : "usc" (default: the static component as a decision variable) or
+        "tikhonov" (plain zeroth order, Eq. 3.73).
+    arrival_cost : the exact arrival cost (default true).
+    nonnegative : bound the loads on the span below by 0 (default false).
+    load_cap : upper bound of each load on the span [N] (default None: none).
+    rate_penalty : weight of ||P_j - P_(j-1)||^2 relative to the load penalty (default 0: none).
+    formulation : "condensed" or "banded", TOML ``mhe_formulation``; default None: the solver's
+        (:data:`MHE_DEFAULT_FORMULATION`).  Must suit the solver (:data:`MHE_SOLVER_FORMULATIONS`).
+    solver_options : merged into the tuned solver options, TOML ``mhe_solver_options``
+        (:func:`bwim.estimators.mhe.tuned_solver_options`).
+    """
+
+    window: int | str | None = _setting(None, "samples")
+    step: int | str | None = _setting(None, "samples", toml="mhe_step")
+    solver: str = _setting(MHE_DEFAULT_SOLVER, toml="mhe_solver")
+    mhe_regularization: str = _setting("usc")
+    arrival_cost: bool = _setting(True)
+    nonnegative: bool = _setting(False)
+    load_cap: float | None = _setting(None, "N")
+    rate_penalty: float = _setting(0.0)
+    formulation: str | None = _setting(None, toml="mhe_formulation")
+    solver_options: dict | None = _setting(None, toml="mhe_solver_options")
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.window is not None:
+            _set(self, "window", check_samples("window", self.window, 2))
+        if self.step is not None:
+            _set(self, "step", check_samples("mhe_step", self.step, 1))
+        if not isinstance(self.solver, str):
+            raise ValueError(f"identification.mhe_solver must be a string, got {self.solver!r}")
+        name = self.solver.strip().lower()
+        if name not in MHE_SOLVERS:
+            raise ValueError(f"identification.mhe_solver: unknown MHE solver {self.solver!r}; use one of "
+                             f"{', '.join(MHE_SOLVERS)}")
+        _set(self, "solver", name)
+        if self.formulation is not None:
+            check_choice("mhe_formulation", self.formulation, MHE_FORMULATIONS)
+            if self.formulation not in MHE_SOLVER_FORMULATIONS[name]:
+                raise ValueError(f"identification.mhe_formulation = {self.formulation!r} does not suit {name} "
+                                 f"(use {', '.join(MHE_SOLVER_FORMULATIONS[name])})")
+        check_choice("mhe_regularization", self.mhe_regularization, MHE_REGULARIZATIONS)
+        _set(self, "arrival_cost", check_bool("arrival_cost", self.arrival_cost))
+        _set(self, "nonnegative", check_bool("nonnegative", self.nonnegative))
+        if self.load_cap is not None:
+            _set(self, "load_cap", check_positive("identification.load_cap", self.load_cap))
+        _set(self, "rate_penalty", check_nonnegative("identification.rate_penalty", self.rate_penalty))
+        _set(self, "solver_options", _check_options("mhe_solver_options", self.solver_options))
+
+    @property
+    def formulation_used(self) -> str:
+        """``formulation``, or the solver's default when none is given."""
+        return self.formulation or MHE_DEFAULT_FORMULATION[self.solver]
+
+
+# ====================================================================== resolution
+SETTINGS = {"static": StaticSettings, "dp": DPSettings, "dp-usc": DPSettings, "mhe": MHESettings}
+"""The settings class of each method."""
+
+METHODS = tuple(SETTINGS)
+
+_CLASSES = (StaticSettings, DPSettings, MHESettings)
+
+
+def toml_keys(cls) -> dict[str, str]:
+    """{``[identification]`` key: field name} of a settings class."""
+    return {(f.metadata.get("toml") or f.name): f.name for f in fields(cls)}
+
+
+IDENTIFICATION_KEYS = tuple(sorted({k for cls in _CLASSES for k in toml_keys(cls)}))
+"""Every key an ``[identification]`` table may have: the union of the methods' TOML keys."""
+
+
+def _refusal(where: str, label: str, keys, valid, of: str) -> str:
+    """The one-line refusal of ``keys``: which they are (each with a near valid key, if any) and the
+    valid keys."""
+    named = []
+    for k in sorted(keys):
+        near = difflib.get_close_matches(k, valid, n=1)
+        named.append(f"{k!r}" + (f" (did you mean {near[0]!r}?)" if near else ""))
+    return f"{where}: {label}: {', '.join(named)}; {of}: {', '.join(valid)}"
+
+
+def check_table(values: dict) -> dict:
+    """Validate an ``[identification]`` table: every key known, every value valid as its method's
+    settings check it.  Returns {settings class: the settings the table gives}."""
+    unknown = set(values) - set(IDENTIFICATION_KEYS)
+    if unknown:
+        raise SettingKeyError(_refusal("problem: [identification]", "keys that apply to no method", unknown,
+                                       IDENTIFICATION_KEYS, "keys of [identification]"))
+    return {cls: cls(**{name: values[key] for key, name in toml_keys(cls).items() if key in values})
+            for cls in _CLASSES}
+
+
+def check_options(method: str, options: dict) -> None:
+    """A :class:`SettingKeyError` if an option is not a setting of ``method``."""
+    cls = settings_class(method)
+    valid = sorted(f.name for f in fields(cls))
+    bad = set(options) - set(valid)
+    if bad:
+        raise SettingKeyError(_refusal(f"identify (method {method})", "options that do not apply", bad, valid,
+                                       f"options of {method}"))
+
+
+def settings_class(method: str):
+    if method not in SETTINGS:
+        raise ValueError(f"identify: method must be one of {', '.join(METHODS)}, got {method!r}")
+    return SETTINGS[method]
+
+
+def with_options(settings, method: str, **options):
+    """``settings`` (of ``method``) with ``options`` in place of its values (None: not given)."""
+    cls = settings_class(method)
+    if type(settings) is not cls:
+        raise ValueError(f"identify (method {method}): settings must be a {cls.__name__}, got "
+                         f"{type(settings).__name__}")
+    check_options(method, options)
+    given = {k: v for k, v in options.items() if v is not None}
+    return replace(settings, **given) if given else settings
+
+
+def settings_for(method: str, problem=None, **options):
+    """The settings of ``method``: the problem's ``[identification]`` values for the keys of that
+    method (the defaults without a problem), overridden by ``options`` (field names; None: not
+    given).  An option that is not a setting of the method is a :class:`SettingKeyError`; a bad
+    value a ValueError naming ``identification.<key>``."""
+    cls = settings_class(method)
+    check_options(method, options)
+    base = cls() if problem is None else problem.identification.settings(method)
+    il = getattr(base, "influence_lines", None)
+    if (isinstance(il, str) and il not in ("fe", "closed-form") and options.get("influence_lines") is None
+            and problem is not None):
+        base = replace(base, influence_lines=str(problem.resolve_path(il)))   # from the problem's folder
+    return with_options(base, method, **options)
+
+
+def resolve(method: str, problem, settings=None, options: dict | None = None):
+    """What an estimator runs with: ``settings`` (if given) or the problem's, with ``options``."""
+    if settings is None:
+        return settings_for(method, problem, **(options or {}))
+    return with_options(settings, method, **(options or {}))
