@@ -22,7 +22,7 @@ The vehicle tables become :attr:`Problem.passages`, what crosses the bridge, who
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 import math
 import tomllib

@@ -27,7 +27,7 @@ import numpy as np
 
 from bwim.influence import InfluenceLines
 from bwim.model.statespace import LOAD_POSITIONS
-from bwim.validation import check_finite, check_finite_array, check_nonnegative, check_positive
+from bwim.validation import check_finite_array, check_nonnegative, check_positive
 
 # ====================================================================== vocabularies
 STATIC_SOLVERS = ("ipopt", "sqpmethod")
