@@ -21,7 +21,7 @@ from bwim.influence import from_beam as fe_influence_lines
 from bwim.influence import from_csv as read_influence_lines
 from bwim.calibration import Calibration, CalibrationRun, calibrate
 from bwim.studies.cost323 import classify as classify_cost323
-from bwim.explain import Explanation, explain
+from bwim.explanation import Explanation, explain
 
 __all__ = ["Problem", "load_problem", "Record", "Estimate", "SolveError", "simulate", "identify",
            "read_measurements", "InfluenceLines", "closed_form_influence_lines",

@@ -193,7 +193,7 @@ def plot_calibration(calibration, problem, path) -> Path:
 
 
 def plot_sparsity(ex, path) -> Path:
-    """Spy plots of the patterns of a :class:`bwim.explain.Explanation`, one panel each, as a PNG
+    """Spy plots of the patterns of a :class:`bwim.explanation.Explanation`, one panel each, as a PNG
     (``bwim explain --plot``)."""
     plt = _pyplot()
 

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import io
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -12,7 +11,7 @@ import pytest
 
 import bwim
 from bwim import cli
-explain = importlib.import_module("bwim.explain")   # the module; the name bwim.explain is its function
+from bwim import explanation as explain  # the module (bwim.explain is its function)
 from bwim.model.bridge import BridgeParameters
 from bwim.estimators import static
 from bwim.influence import closed_form_values

@@ -1,6 +1,6 @@
 """``bwim explain PROBLEM.toml [--method M] [--measurements CSV] [--plot]``.
 
-Prints the optimisation problem an estimator builds (:mod:`bwim.explain`); with ``--plot`` also
+Prints the optimisation problem an estimator builds (:mod:`bwim.explanation`); with ``--plot`` also
 writes its sparsity patterns as ``sparsity_<method>.png`` (:func:`bwim.plots.plot_sparsity`).
 """
 from __future__ import annotations
@@ -28,7 +28,7 @@ def run(args) -> int:
     """Run ``bwim explain`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
     from bwim.cli.identify import estimator_options
     from bwim.estimators.settings import settings_for
-    from bwim.explain import explain, format_text, record_for
+    from bwim.explanation import explain, format_text, record_for
     from bwim.problem import load_problem
 
     problem = load_problem(args.problem)
