@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from bwim.cache import StructureCache
-from bwim.validation import check_finite_array, check_positive
+from bwim.validation import check_finite_array, check_positive, first_non_increasing
 
 
 @dataclass(frozen=True)
@@ -56,8 +56,8 @@ class InfluenceLines:
         if x.ndim != 1 or x.size < 2:
             raise ValueError(f"influence_lines.positions must be a 1-D array of at least 2 "
                              f"positions, got shape {x.shape}")
-        if np.any(np.diff(x) <= 0):
-            i = int(np.argmax(np.diff(x) <= 0))
+        i = first_non_increasing(x)
+        if i is not None:
             raise ValueError(f"influence_lines.positions must increase strictly, got "
                              f"{x[i]} then {x[i + 1]} m ({self.source})")
         if v.ndim == 1:

@@ -20,7 +20,7 @@ import re
 import numpy as np
 
 from bwim.record import Record
-from bwim.validation import covers_interval
+from bwim.validation import covers_interval, first_non_increasing
 
 
 def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
@@ -95,9 +95,8 @@ def increasing_column(cols: dict, name: str, path, what: str, unit: str = "", ro
     x = cols[name]
     if x.size < 2:
         raise ValueError(f"{what} {path}: needs at least 2 {rows}, got {x.size}")
-    bad = np.flatnonzero(np.diff(x) <= 0)
-    if bad.size:
-        i = int(bad[0])
+    i = first_non_increasing(x)
+    if i is not None:
         raise ValueError(f"{what} {path}: column '{name}' must increase strictly, but line {i + 3} has "
                          f"{name} = {x[i + 1]!r}{unit} after {name} = {x[i]!r}{unit}")
     return x

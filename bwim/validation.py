@@ -76,3 +76,10 @@ def covers_interval(t, start: float, end: float) -> bool:
     t = np.asarray(t, dtype=float)
     slack = float(np.median(np.diff(t))) * (1 + 1e-9)
     return not (t[0] > start + slack or t[-1] < end - slack)
+
+
+def first_non_increasing(x) -> int | None:
+    """The first index ``i`` with ``x[i + 1] <= x[i]`` of a 1-D array, or None when ``x`` increases
+    strictly (positions along the span, sample times): the callers word the error for their field."""
+    bad = np.flatnonzero(np.diff(np.asarray(x, dtype=float)) <= 0)
+    return int(bad[0]) if bad.size else None

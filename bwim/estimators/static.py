@@ -116,20 +116,16 @@ def _weight_matrix(weights, k: int) -> np.ndarray:
 
 
 def _bounds(bounds, n: int, cap: float) -> tuple[np.ndarray, np.ndarray]:
+    """The (lower, upper) weight bounds [N] of each of the ``n`` axles: ``0 <= N_i <= cap`` by
+    default.  ``bounds`` is :attr:`StaticSettings.bounds`, already checked as a pair of numbers or
+    of number sequences; what needs ``n`` (one value an axle, lower <= upper) is checked here."""
     if bounds is None:
         return np.zeros(n), np.full(n, float(cap))
-    try:
-        lower, upper = bounds
-    except (TypeError, ValueError):
-        raise ValueError(f"bounds must be a pair (lower, upper) of numbers or of {n} values, "
-                         f"got {bounds!r}") from None
     out = []
-    for name, b in (("lower", lower), ("upper", upper)):
+    for name, b in zip(("lower", "upper"), bounds):
         arr = np.full(n, float(b)) if np.ndim(b) == 0 else np.array(b, dtype=float)
         if arr.shape != (n,):
             raise ValueError(f"bounds: {name} must be a number or {n} values (one an axle), got {b!r}")
-        if np.any(np.isnan(arr)):
-            raise ValueError(f"bounds: {name} must not be NaN, got {b!r}")
         out.append(arr)
     lo, hi = out
     if np.any(lo > hi):

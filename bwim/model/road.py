@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 import scipy.interpolate
 
-from bwim.validation import check_finite_array, check_positive
+from bwim.validation import check_finite_array, check_positive, first_non_increasing
 
 REFERENCE_SPATIAL_FREQUENCY = 0.1
 """n_0 [cycle/m] of ISO 8608 (Eq. 3.41)."""
@@ -61,8 +61,8 @@ class RoadProfile:
         if x.ndim != 1 or x.shape != r.shape or x.size < 2:
             raise ValueError(f"road ({self.name}): x and r must be 1-D of equal length >= 2, "
                              f"got {x.shape} and {r.shape}")
-        if np.any(np.diff(x) <= 0):
-            i = int(np.argmax(np.diff(x) <= 0))
+        i = first_non_increasing(x)
+        if i is not None:
             raise ValueError(f"road ({self.name}): x must be strictly increasing; x[{i}]={x[i]}, "
                              f"x[{i + 1}]={x[i + 1]}")
         object.__setattr__(self, "x", x)
