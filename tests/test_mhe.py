@@ -334,7 +334,7 @@ def test_bad_settings_raise_value_errors_naming_the_field_before_any_build(kwarg
     def no_build(*_a, **_k):
         raise AssertionError("a window problem was built before the settings were checked")
 
-    monkeypatch.setattr(M, "window_qp", no_build)
+    monkeypatch.setattr(M.estimator, "window_qp", no_build)     # where the estimator looks it up
     with pytest.raises(ValueError, match=match):
         api.identify(prob, rec, method="mhe", **{"regularization": 1e-3, **kwargs})
 

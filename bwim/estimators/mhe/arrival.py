@@ -1,0 +1,133 @@
+"""The arrival cost of the moving-horizon window: the exact prior of its first state and of the
+static component, carried from window to window by a square-root Kalman filter.
+
+**What it replaces.**  The window (:mod:`bwim.estimators.mhe.window`) sees the samples
+``s .. s+W-1``; the samples before it enter only through the arrival cost, a function of the
+window's first state ``X_s`` and of the static component ``c``.  In internal units (moments /
+(g p), loads / p, so ``rho`` is the internal load weight) the samples ``j < s`` contribute::
+
+    sum_{j<s} ||z_j - Q X_j - D_j P_j||^2 + rho ||P_j - m_j c||^2          (Eqs. 3.76, 3.74)
+
+with ``X_{j+1} = F X_j + G_j P_j`` (Eqs. 3.60-3.71) and ``X_0 = 0`` (the bridge at rest at the
+first sample).  The exact arrival cost is this sum minimised over ``P_0 .. P_{s-1}`` with
+``X_s`` and ``c`` given (Rao, Rawlings and Lee 2001, section 3).
+
+**Derivation.**  The sum is twice the negative log-likelihood of the linear-Gaussian model::
+
+    P_j ~ N(m_j c, I / rho),    z_j = Q X_j + D_j P_j + v_j,    v_j ~ N(0, I),
+
+so the loads act as process noise with mean ``m_j c`` and the moment misfit as unit measurement
+noise.  Minimising a joint Gaussian exponent over some of its variables leaves (the Schur
+complement) the exponent of the marginal density of the others, and the density of ``X_s`` and
+``z_0 .. z_{s-1}`` factors into the Kalman filter's prior on ``X_s`` and the densities of the
+past innovations (the prediction-error decomposition), so the exact arrival cost is::
+
+    ||X_s - xhat_s(c)||^2_{Sigma_s^-1} + sum_{j<s} ||S_j^-1/2 (z_j - zhat_j(c))||^2
+
+(``xhat_s``, ``Sigma_s`` the predicted mean and covariance of ``X_s`` given ``z_0 .. z_{s-1}``,
+``S_j`` the innovation covariance).  The covariances do not depend on ``c`` and the means are
+affine in it, so the filter carries ``xhat_s(c) = xhat_s + Psi_s c`` and the innovations sum to
+``c^T A_s c - 2 b_s^T c`` (plus a constant): the prior is exact in ``(X_s, c)`` jointly.
+
+The bridge at rest makes ``Sigma_0 = 0``: the information of the state is *infinite* in every
+direction the past loads have not excited (at the first sample in all of them), which no finite
+information matrix represents.  The prior is therefore carried as the filter's square-root
+covariance ``L_s`` (``Sigma_s = L_s L_s^T``) and imposed as ``X_s = xhat_s + Psi_s c + L_s e``
+with cost ``||e||^2``, which is ``||X_s - xhat_s(c)||^2_{Sigma^-1}`` where Sigma is invertible
+and pins ``X_s`` to ``xhat_s(c) + range(Sigma)`` where it is not.  :class:`ArrivalCost` updates
+``L`` by the array (QR) form of the square-root filter (Kailath, Sayed and Hassibi 2000, chapter
+12), which never forms an inverse of a covariance.
+
+**Consequences.**  Without bounds and rate penalty the last window equals the whole-record DP
+(or DP+USC) solution over its samples, and the load of sample j as the window starting at j
+estimates it equals the whole-record solution of the record cut at ``j + W - 1`` (fixed-lag
+smoothing; tests/test_mhe.py checks both).  With bounds or a rate penalty the prior is the
+unconstrained filter's (the usual MHE approximation): the past's loads enter it unbounded.
+
+References: C. V. Rao, J. B. Rawlings, J. H. Lee, "Constrained linear state estimation -- a
+moving horizon approach", Automatica 37 (2001) 1619-1628.  T. Kailath, A. H. Sayed, B. Hassibi,
+*Linear Estimation*, Prentice Hall, 2000.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+
+class ArrivalCost:
+    """Exact prior of the window's first state (and static component): a square-root Kalman filter.
+
+    The loads are process noise ``N(m_j c, I / rho)`` (``m_j`` the active mask; without the
+    static component ``N(0, I / rho)``), the moment misfit unit measurement noise, in internal
+    units.  For each sample leaving the horizon, :meth:`step` conditions ``[X_j; P_j]`` on
+    ``Z_j`` and propagates through ``[F, G_j]`` with the array algorithm::
+
+        [[I_k, H C^1/2], [0, M C^1/2]]  =  [[S^1/2, 0], [Kbar, L']] U   (U orthogonal, by QR)
+
+    ``H = [Q, D_j]``, ``M = [F, G_j]``, ``C^1/2 = blkdiag(L, I / sqrt(rho))`` over the active
+    axles.  The mean is kept affine in c (``xhat + Psi c``) and the normalised innovation
+    ``S^-1/2 (Z_j - H m(c)) = nu0 - N c`` adds ``N^T N`` to A and ``N^T nu0`` to b.
+
+    Attributes
+    ----------
+    xhat : (n,) state mean for c = 0.  Psi : (n, a).  L : (n, n) square-root covariance.
+    A : (a, a), b : (a,) the past's quadratic in c.  seen : (a,) bool, axle on the span so far.
+    """
+
+    def __init__(self, F, Q, rho_internal: float, n_axles: int, static: bool, F_blocks=None):
+        self.F = np.asarray(F, dtype=float)
+        self.F_blocks = None if F_blocks is None else tuple(np.asarray(v, dtype=float)[:, None]
+                                                            for v in F_blocks)
+        self.Q = np.asarray(Q, dtype=float)
+        n = self.F.shape[0]
+        self.sigma = 1.0 / math.sqrt(rho_internal)
+        self.static = bool(static)
+        self.xhat = np.zeros(n)
+        self.L = np.zeros((n, n))
+        a = n_axles
+        self.Psi = np.zeros((n, a))
+        self.A = np.zeros((a, a))
+        self.b = np.zeros(a)
+        self.seen = np.zeros(a, dtype=bool)
+        self.steps = 0
+
+    def _f(self, X):
+        """F X for X (n, m), in O(n m) with the modal model's four diagonal blocks."""
+        if self.F_blocks is None:
+            return self.F @ X
+        a, b, c, d = self.F_blocks
+        m = a.shape[0]
+        return np.vstack([a * X[:m] + b * X[m:], c * X[:m] + d * X[m:]])
+
+    def step(self, z, G, D, active):
+        """Condition on sample j (z (k,), G (n, a), D (k, a), active (a,)) and move to j + 1."""
+        F, Q, L = self.F, self.Q, self.L
+        n, k = F.shape[0], Q.shape[0]
+        act = np.flatnonzero(active)
+        na = act.size
+        pre = np.zeros((k + n, k + n + na))
+        pre[:k, :k] = np.eye(k)
+        pre[:k, k:k + n] = Q @ L
+        pre[k:, k:k + n] = self._f(L)
+        if na:
+            pre[:k, k + n:] = D[:, act] * self.sigma
+            pre[k:, k + n:] = G[:, act] * self.sigma
+        r = np.linalg.qr(pre.T, mode="r")
+        post = r.T                                          # lower triangular (k + n, k + n)
+        s_half = post[:k, :k]
+        kbar = post[k:, :k]
+        self.L = post[k:, k:].copy()
+        nu0 = np.asarray(z, dtype=float) - Q @ self.xhat
+        nu0 = scipy.linalg.solve_triangular(s_half, nu0, lower=True, check_finite=False)
+        self.xhat = self._f(self.xhat[:, None])[:, 0] + kbar @ nu0
+        if self.static:
+            hc = Q @ self.Psi + D * active[None, :]             # d innovation / d c (with minus)
+            Nc = scipy.linalg.solve_triangular(s_half, hc, lower=True, check_finite=False)
+            self.A += Nc.T @ Nc
+            self.b += Nc.T @ nu0
+            self.Psi = self._f(self.Psi) + G * active[None, :] - kbar @ Nc
+        self.seen |= np.asarray(active, dtype=bool)
+        self.steps += 1
+
