@@ -281,6 +281,45 @@ def test_nonnegative_loads_respect_the_bound_without_growing_the_weight_error():
     assert bounded.info["load_bounds_N"] == [0.0, None]
 
 
+def flipped(rec):
+    """The record with the gauges wired the other way round (every moment's sign flipped)."""
+    return Record(t=rec.t, measured_moments=-rec.measured_moments, sensor_positions=rec.sensor_positions)
+
+
+BOUNDS_KW = dict(method="mhe", regularization=1e-3, window=30, step=6, solver="osqp")
+
+
+@pytest.mark.parametrize("mhe_regularization", ["usc", "tikhonov"])
+def test_nonnegative_loads_on_a_sign_flipped_record_give_no_negative_weight(mhe_regularization):
+    prob, rec, *_ = small_record()
+    est = api.identify(prob, flipped(rec), nonnegative=True, mhe_regularization=mhe_regularization, **BOUNDS_KW)
+    assert np.nanmin(est.loads) >= -1e-9 * np.nanmax(est.loads)
+    assert np.all(est.axle_weights >= 0.0), est.axle_weights
+    if mhe_regularization == "usc":                # the unbounded static component is negative
+        assert max(est.info["static_component_N"]) < -1e4
+        assert est.info["weights_clipped_to_bounds"] == [True, True]
+        assert "projected onto the load bounds 0 N <= P" in est.info["weights_from"]
+
+
+@pytest.mark.parametrize("mhe_regularization", ["usc", "tikhonov"])
+def test_a_load_cap_of_one_newton_gives_no_weight_above_it(mhe_regularization):
+    prob, rec, *_ = small_record()
+    est = api.identify(prob, rec, load_cap=1.0, mhe_regularization=mhe_regularization, **BOUNDS_KW)
+    assert np.nanmax(est.loads) <= 1.0 + 1e-9
+    assert np.all(est.axle_weights <= 1.0), est.axle_weights
+    if mhe_regularization == "usc":                # the unbounded static component is tens of kN
+        assert min(est.info["static_component_N"]) > 1e4
+
+
+def test_without_bounds_the_weights_are_the_static_component_unchanged():
+    prob, rec, *_ = small_record()
+    est = api.identify(prob, flipped(rec), **BOUNDS_KW)
+    np.testing.assert_array_equal(est.axle_weights, est.info["static_component_N"])
+    assert np.all(est.axle_weights < 0)           # without bounds nothing holds them up
+    assert "weights_clipped_to_bounds" not in est.info
+    assert est.info["weights_from"] == "static component c of the last window (Eq. 3.87 of the whole-record estimate)"
+
+
 # ------------------------------------------------------------------ the comparison grid
 def reference_variant(speed, road, noise):
     data = tomllib.loads((ROOT / "problems" / "reference.toml").read_text())

@@ -18,7 +18,7 @@ before -- gives the loads of the samples leaving the horizon.  The parts:
 * :mod:`~bwim.estimators.mhe.solvers`: the supported QP solvers, their tuned options
   (:func:`tuned_solver_options`), how each is called and its status;
 * :mod:`~bwim.estimators.mhe.estimator`: the window loop (:class:`MovingHorizonEstimator`,
-  :class:`MHEResult`) and what the outputs are;
+  :class:`MHEResult`) and the reported weights (Eq. 3.87, within the load bounds);
 * here: :func:`identify_mhe`, a problem and a record in, an :class:`~bwim.estimate.Estimate` out.
 
 A window whose solver does not report success raises :class:`~bwim.estimate.SolveError`, naming
@@ -38,7 +38,7 @@ from bwim.estimators.method_two import record_model
 from bwim.estimators.mhe.arrival import ArrivalCost
 from bwim.estimators.mhe.estimator import (DEFAULT_STEP_FRACTION, DEFAULT_WINDOW_MAX, DEFAULT_WINDOW_S,
                                            REGULARIZATIONS, MHEResult, MovingHorizonEstimator,
-                                           window_and_step)
+                                           axle_weights, window_and_step)
 from bwim.estimators.mhe.solvers import (DEFAULT_FORMULATION, DEFAULT_SOLVER, FORMULATIONS, HPIPM_INF,
                                          SOLVER_FORMULATIONS, SUPPORTED_SOLVERS, check_solver,
                                          tuned_solver_options)
@@ -105,8 +105,8 @@ def identify_mhe(problem, record, settings: MHESettings | None = None, **options
     -------
     Estimate
         ``method="mhe"``, ``loads`` (N, a) [N] (NaN off the span), ``axle_weights`` [N] by
-        Eq. 3.87 (with USC: ``c`` of the last window, :mod:`bwim.estimators.mhe.estimator`,
-        "Outputs"),
+        Eq. 3.87 (with USC: ``c`` of the last window; within the load bounds when one is set:
+        :mod:`bwim.estimators.mhe.estimator`, "Outputs"),
         ``fitted_moments`` [N m], ``solver_status`` ("solved" when every window succeeded),
         ``horizon`` (:class:`~bwim.estimate.HorizonReport`: the window, the step, each window's
         status in the solver's words, its solve time (the CasADi call: QP data and solve) and
@@ -114,7 +114,8 @@ def identify_mhe(problem, record, settings: MHESettings | None = None, **options
         solves), the real-time factor (processing time of all windows / record duration; the
         one-time build is ``build_time_s``) and the structure of the window problem),
         ``lambda_selection``, and ``details`` with ``solver``, ``formulation``,
-        ``static_component_N``, ``emitted_load_means_N``, ``weights_from``, ...
+        ``static_component_N``, ``emitted_load_means_N``, ``weights_from`` and, with a load
+        bound, ``weights_clipped_to_bounds``, ...
 
     Raises
     ------
@@ -154,8 +155,9 @@ def identify_mhe(problem, record, settings: MHESettings | None = None, **options
     emitted = axle_means(np.where(stages.active, res.loads, 0.0), stages.active)
     # Eq. 3.87: USC's static component is the time average of the loads as estimated from every
     # sample (the fixed-point property c = mean P); the average of the emitted, lagged loads is
-    # in the details.  Plain Tikhonov has no c: the emitted loads' average.
-    weights = res.static_component if usc else emitted
+    # in the details.  Plain Tikhonov has no c: the emitted loads' average.  Either within the
+    # load bounds (estimator module docstring, "Weights within the load bounds").
+    weights, weights_from, clipped = axle_weights(res.static_component, emitted, usc, lower, upper)
     horizon = HorizonReport(
         window=W, window_s=W * h, step=s, starts=tuple(int(v) for v in res.window_starts),
         statuses=tuple(res.statuses), iterations=tuple(int(i) for i in res.iterations),
@@ -169,12 +171,13 @@ def identify_mhe(problem, record, settings: MHESettings | None = None, **options
                           None if not math.isfinite(upper) else upper],
         "rate_penalty": float(settings.rate_penalty),
         "static_component_N": res.static_component.tolist(),
-        "weights_from": "static component c of the last window (Eq. 3.87 of the whole-record "
-                        "estimate)" if usc else "Eq. 3.87 of the emitted loads",
+        "weights_from": weights_from,
         "emitted_load_means_N": emitted.tolist(),
         "samples_on_span": stages.active.sum(axis=0).tolist(),
         "load_scale_N": res.info["load_scale_N"],
     })
+    if math.isfinite(lower) or math.isfinite(upper):
+        details["weights_clipped_to_bounds"] = clipped.tolist()     # which weights sit at a bound
     its = horizon.iterations
     report = SolverReport(name=solver, status="solved", success=True,
                           iterations=int(np.sum(its)) if horizon.iterations_known else len(its),

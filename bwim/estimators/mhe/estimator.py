@@ -9,7 +9,7 @@ and each window only packs its parameters, solves and reads the solution back.
 **Outputs.**  Each window finalises the loads of the samples that leave the horizon before the
 next window (its first ``step`` samples; the last window all of its samples), so the reported
 load of sample j has seen at least ``W - step`` samples after it.  Loads are NaN while an axle is
-off the span.  Axle weights (Eq. 3.87): with the static component, ``c`` of
+off the span.  Axle weights (Eq. 3.87, :func:`axle_weights`): with the static component, ``c`` of
 the last window -- the time average of every load as estimated from all the samples (at the
 optimum ``c`` is the mean of the loads it regularises; with the exact prior and no bounds it
 equals DP+USC's weights to round-off); the average of the emitted, lagged loads is
@@ -18,6 +18,21 @@ the emitted loads.  Why not the emitted loads for USC too: they are lagged estim
 made before most of the crossing was seen, and with bounds their average is biased upward
 (negative excursions clipped, none of the positive ones); measured on a 5 kN front axle with 5 %
 noise, clipping moved that average from -1 % to +27 % while ``c`` did not move.
+
+*Weights within the load bounds.*  The bounds apply to what is reported.  At the window's
+optimum the terms in ``c`` vanish: ``rho sum_j m_j (c - P_j)`` and the arrival cost's (``A``,
+``b`` and, through the first state, ``Psi``), so ``c`` is the average of the window's bounded
+loads pulled by the prior of the samples before -- and that prior is the unconstrained
+filter's, whose past loads were never bounded.  ``c`` can therefore leave the bounds the loads
+keep: on a sign-flipped record with ``nonnegative = true`` every load was >= 0 and ``c`` -57.7
+and -28.8 kN; with ``load_cap = 1`` N every load was <= 1 N and ``c`` 57.7 and 28.8 kN.  With a
+bound set, the weights are ``c`` (Tikhonov: the emitted loads' average) projected onto
+``[lower, upper]``, the nearest weights the bounds admit, and ``details`` say which axles were
+clipped (``weights_clipped_to_bounds``) and keep the unprojected ``c``
+(``static_component_N``).  Where ``c`` lies within the bounds nothing changes: on the light
+front axle of tests/test_mhe.py (30 kN, 5 % noise) ``nonnegative`` left ``c`` 0.9 % off while
+the bounded emitted loads' average was 1.8 % off.  For Tikhonov the projection only removes
+the solver's round-off (emitted averages of -4e-20 N measured with ``nonnegative``).
 """
 from __future__ import annotations
 
@@ -343,3 +358,33 @@ class MovingHorizonEstimator:
                          build_time=qp.build_time, cache_hit=hit, structure=self.structure, window_qp=qp,
                          last_window_loads=last_window, info={"load_scale_N": ps})
 
+
+# ====================================================================== axle weights
+def axle_weights(static_component, emitted_means, static: bool, lower: float = -np.inf,
+                 upper: float = np.inf) -> tuple[np.ndarray, str, np.ndarray]:
+    """Eq. 3.87's axle weights of a run, within the load bounds (module docstring "Outputs").
+
+    Parameters
+    ----------
+    static_component : (a,) c of the last window [N] (:attr:`MHEResult.static_component`).
+    emitted_means : (a,) each axle's emitted loads averaged over its samples on the span [N].
+    static : True with the static component (USC), False for plain Tikhonov.
+    lower, upper : the loads' bounds [N] (-inf, inf: none).
+
+    Returns
+    -------
+    weights : (a,) [N]: ``c`` (USC) or the emitted loads' average (Tikhonov), projected onto
+        ``[lower, upper]`` when a bound is set (unchanged without bounds).
+    source : what the weights are, for the result's details.
+    clipped : (a,) bool, the axles whose weight the projection moved.
+    """
+    weights = np.asarray(static_component if static else emitted_means, dtype=float)
+    source = ("static component c of the last window (Eq. 3.87 of the whole-record estimate)" if static
+              else "Eq. 3.87 of the emitted loads")
+    if not (math.isfinite(lower) or math.isfinite(upper)):
+        return weights, source, np.zeros(weights.shape, dtype=bool)
+    kept = np.clip(weights, lower, upper)
+    clipped = kept != weights
+    bound = " <= ".join([f"{lower:g} N"] * math.isfinite(lower) + ["P"] + [f"{upper:g} N"] * math.isfinite(upper))
+    moved = ", ".join(str(i + 1) for i in np.flatnonzero(clipped)) or "none"
+    return kept, f"{source}, projected onto the load bounds {bound} (axles clipped: {moved})", clipped
