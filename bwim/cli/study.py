@@ -1,8 +1,11 @@
 """``bwim study STUDY.toml [--out DIR] [--scheduler ADDR] [--workers N] [--limit N]``.
 
 Runs the rows of the study (:mod:`bwim.studies.study`, where the study file is described) that
-are not yet in ``DIR/results.csv``, writes ``report.md`` and prints the COST 323 classes.  An
-interrupted run (Ctrl-C) keeps the rows written so far and exits with 130.
+are not yet in ``DIR/results.csv``, writes ``report.md`` and prints the COST 323 classes.  The
+methods' options and the scenarios to run (the first ``--limit``) are checked before any work (a
+bad one: one line, exit 2).  An interrupted run (Ctrl-C, SIGTERM) stops its workers, keeps the rows
+written so far and exits with 130; a killed one leaves no worker behind.  A second run into the
+same ``DIR`` while one runs is refused (``DIR/study.lock`` holds the owner's process id).
 """
 from __future__ import annotations
 
@@ -27,7 +30,11 @@ def run(args) -> int:
     interrupted."""
     from bwim.studies.study import RESULTS_FILE, load_study, run_study
 
-    study = load_study(args.study)
+    try:
+        study = load_study(args.study)
+    except KeyboardInterrupt:
+        print("\nstudy: interrupted while loading the study file; nothing was written", file=sys.stderr)
+        return 130
     out = Path(args.out or Path("out") / study.name)
     try:
         result = run_study(study, out, scheduler=args.scheduler, workers=args.workers, limit=args.limit)

@@ -169,6 +169,18 @@ def prepare(problem, record, settings: StaticSettings | None = None) -> StaticPr
                              influence_source=il.source)
 
 
+def check_settings(problem, settings: StaticSettings) -> None:
+    """What :func:`prepare` checks of ``settings`` without a record (B against the problem's
+    sensors, the bounds against its axles, a file of influence lines), so that a study can refuse a
+    bad method before its first scenario."""
+    from bwim import influence
+
+    _weight_matrix(settings.weights, len(problem.sensor_positions))
+    _bounds(settings.bounds, problem.n_axles, settings.weight_cap)
+    if settings.influence_lines not in (None, "fe"):        # the FE beam's are built by every solve
+        influence.resolve(problem, settings.influence_lines)
+
+
 # ---------------------------------------------------------------------------------------- solver
 SOLVER_CACHE = StructureCache("static_solver", maxsize=16)
 """Method I solvers by (samples, sensors, axles, solver, options): the record length is in the

@@ -114,9 +114,10 @@ def write_report(study, rows, out, run) -> tuple[Path, dict]:
     if load_cols:
         lines += ["", "## Load errors (Eq. 3.86, median over scenarios)", "", "| method | axle | median [%] |",
                   "|---|---|---|"]
+        n_axles = max((int(r["n_axles"]) for r in load_cols if r.get("n_axles", "").isdigit()), default=0)
         for m in study.methods:
             mine = [r for r in load_cols if r["method"] == m.label]
-            for i in range(1, study.n_axles + 1):
+            for i in range(1, n_axles + 1):
                 med = _median(mine, f"load_err_{i}")
                 if mine and math.isfinite(med):
                     lines.append(f"| {m.label} | {i} | {med:.2f} |")

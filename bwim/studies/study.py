@@ -36,15 +36,23 @@ weights).  Scenario ``i`` draws its values, in the order of the file, from
 ``numpy.random.default_rng([seed, i])``: a scenario does not depend on how many there are, so
 ``--limit N`` gives the first N scenarios of the same population.
 
-Every scenario is validated as a problem (:func:`bwim.problem.problem_from_dict`) and every method
-checked before any work starts; a bad file raises ``ValueError`` naming the key.
+Scenarios are made on demand (:class:`Scenarios`): loading a study of 10^7 scenarios costs no
+more than loading one of ten.  Loading checks the file, the base problem, scenario 0 as a problem
+(:func:`bwim.problem.problem_from_dict`) and every method (:func:`check_methods`: its settings
+resolved by :func:`bwim.estimators.settings.settings_for` for scenario 0's problem, and its solver
+built on a tiny problem, so an unknown ``qpsol`` or solver option is caught); a run then checks
+each scenario it will run (the first ``--limit``) before any work starts.  A bad file raises
+``ValueError`` naming the key.
 
 Execution: each scenario is simulated once (:func:`bwim.api.simulate`) and identified by each
 method (:func:`bwim.api.identify`) in a worker process (``--workers``, default the CPU count;
-``multiprocessing`` 'spawn' context, never threads: CASADI_NOTES.md), or on a Dask cluster
+``multiprocessing`` 'spawn' context, never threads: CASADI_NOTES.md; the workers die with the
+parent and stop on Ctrl-C or SIGTERM, :mod:`bwim.studies.workers`), or on a Dask cluster
 (``--scheduler tcp://host:port``; start its workers with ``--nthreads 1``; a lock makes the
 scenarios of one worker process run one at a time in any case).  A worker process keeps the
 forward model's CasADi graph and the estimators' solvers across scenarios of one structure.
+One run at a time writes into an ``--out``: ``study.lock`` holds the owner's process id
+(:mod:`bwim.studies.lock`; a stale lock, its owner gone, is taken over).
 
 Output in ``--out DIR``: ``results.csv``, one row per (scenario, method) with the drawn values,
 the weight errors (Eq. 3.88, per axle and gross), the group errors, the load errors (Eq. 3.86,
@@ -57,6 +65,7 @@ from __future__ import annotations
 
 import copy
 import csv
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 import hashlib
 import itertools
@@ -64,11 +73,15 @@ import json
 import math
 import os
 from pathlib import Path
+import re
 import sys
 import threading
 import time
 
 import numpy as np
+
+from bwim.studies.lock import LOCK_FILE, StudyLocked, locked  # noqa: F401 - LOCK_FILE, StudyLocked re-exported
+from bwim.studies.workers import interruptible
 
 RESULTS_FILE = "results.csv"
 REPORT_FILE = "report.md"
@@ -104,6 +117,74 @@ class Scenario:
     digest: str
 
 
+class Scenarios(Sequence):
+    """The scenarios of a study, made on demand: ``scenarios[i]`` is grid point ``i // draws`` (the
+    first [grid] key outermost) with draw ``i % draws`` of [random] from
+    ``numpy.random.default_rng([seed, i])``.  Indexing draws the values; :meth:`problem` validates."""
+
+    def __init__(self, base: dict, problem_path: Path, seed: int, grid_leaves, random_leaves, draws: int):
+        self.base, self.problem_path, self.seed, self.draws = base, problem_path, seed, draws
+        self.grid_leaves = tuple((k, tuple(v)) for k, v in grid_leaves)
+        self.random_leaves = tuple(random_leaves)
+        self._n = math.prod(len(v) for _, v in self.grid_leaves) * draws
+        if self._n > sys.maxsize:
+            raise ValueError(f"study: {self._n:.3g} scenarios ([grid] points x study.scenarios) are more "
+                             f"than can be counted")
+        self.width = max(4, len(str(self._n - 1)))
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(self._n))]
+        i = int(i)
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(f"scenario {i} of {self._n}")
+        return self._draw(i)
+
+    def id_of(self, i: int) -> str:
+        return f"s{i:0{self.width}d}"
+
+    def index_of(self, sid: str) -> int | None:
+        """The index of scenario id ``sid``, None if it is not one of this study's."""
+        m = re.fullmatch(r"s(\d+)", str(sid))
+        if m is None or len(m.group(1)) != self.width or int(m.group(1)) >= self._n:
+            return None
+        return int(m.group(1))
+
+    def _draw(self, index: int) -> Scenario:
+        g, r = divmod(index, self.draws)
+        point = []
+        for _, values in reversed(self.grid_leaves):      # mixed radix, the first key outermost
+            g, j = divmod(g, len(values))
+            point.append(values[j])
+        point.reverse()
+        rng = np.random.default_rng([self.seed, index])
+        values = {k: copy.deepcopy(v) for (k, _), v in zip(self.grid_leaves, point)}
+        values.update({k: _draw(spec, rng) for k, spec in self.random_leaves})
+        data = copy.deepcopy(self.base)
+        for k, v in values.items():
+            _set(data, k, v)
+        return Scenario(index, self.id_of(index), values, data, _digest(data))
+
+    def problem(self, scenario: Scenario):
+        """The validated problem of ``scenario``; a ValueError names the scenario and its values."""
+        from bwim.problem import problem_from_dict
+
+        try:
+            problem = problem_from_dict(copy.deepcopy(scenario.data), source=self.problem_path.resolve())
+        except ValueError as exc:
+            shown = ", ".join(f"{k} = {v!r}" for k, v in scenario.values.items())
+            raise ValueError(f"study: scenario {scenario.id} ({_short(shown)}): {exc}") from None
+        if problem.crosses == "geometry":
+            raise ValueError(f"study.problem {self.problem_path}: the base problem has no vehicle or "
+                             f"forces to simulate (axle geometry only)")
+        return problem
+
+
 @dataclass(frozen=True)
 class Study:
     """A validated study (see the module docstring)."""
@@ -112,13 +193,11 @@ class Study:
     source: Path
     problem_path: Path
     seed: int
-    scenarios: tuple[Scenario, ...]
+    scenarios: Scenarios
     methods: tuple[MethodSpec, ...]
     varied: tuple[str, ...]
     test_conditions: str = "RII"
     environment: str = "I"
-    n_axles: int = 0
-    n_groups: int = 0
 
 
 def _leaves(table: dict, prefix: str = ""):
@@ -215,6 +294,11 @@ def _set(data: dict, dotted: str, value) -> None:
     node[keys[-1]] = value
 
 
+def _short(text: str, limit: int = 80) -> str:
+    text = str(text)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
 def _digest(data: dict) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
@@ -250,11 +334,70 @@ def _method_specs(entries) -> tuple[MethodSpec, ...]:
     return tuple(out)
 
 
+def check_methods(methods, problem) -> None:
+    """Check every method of a study for ``problem`` before any work: its settings resolved by
+    :func:`bwim.estimators.settings.settings_for` (the problem's ``[identification]`` table with
+    the method's options over it), then what needs no record (:func:`_preflight`).  A ValueError
+    names the method table, the option and the value."""
+    from bwim.estimators.settings import settings_for
+
+    for j, m in enumerate(methods):
+        try:
+            _preflight(m.method, settings_for(m.method, problem, **m.options), problem)
+        except (ValueError, RuntimeError, OSError) as exc:
+            raise ValueError(f"methods[{j}] ({m.label}): {_one_line(exc)}") from None
+
+
+def _one_line(exc: BaseException, limit: int = 300) -> str:
+    """One line of an error: CasADi's last located message (".../file.cpp:123: what") without its
+    location and its list of suggestions, or the first line."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    located = [m.group(1) for ln in lines if (m := re.match(r"^\.\.\./\S+?:\d+: (.*)$", ln))]
+    text = located[-1] if located else (lines[0] if lines else type(exc).__name__)
+    return _short(text, limit)
+
+
+def _preflight(method: str, settings, problem) -> None:
+    """What identifying ``problem`` by ``method`` with ``settings`` checks before its record: the
+    bounds and B against the axles and sensors and a file of influence lines (Method I), and the
+    solver with its options, built on a tiny problem (an unknown qpsol or option is refused by CasADi
+    when it builds, not when it solves)."""
+    import casadi as ca
+
+    if method == "static":
+        from bwim.estimators import static
+
+        static.check_settings(problem, settings)
+        try:
+            static.build_solver(2, len(problem.sensor_positions), problem.n_axles, settings.solver,
+                                settings.qpsol, settings.solver_options)
+        except RuntimeError as exc:
+            raise ValueError(f"identification.solver_options = {_short(settings.solver_options)!s} "
+                             f"({settings.solver}): {_one_line(exc)}") from None
+    elif method == "mhe":
+        from bwim.estimators.mhe import tuned_solver_options
+
+        name = settings.solver
+        if not (ca.has_nlpsol(name) if name == "ipopt" else ca.has_conic(name)):
+            raise ValueError(f"identification.mhe_solver: {name!r} is not available in this CasADi build")
+        if settings.solver_options and name in ("osqp", "ipopt"):
+            # a one-variable problem of the same plugin (hpipm needs its stage structure, and
+            # qpOASES prints a banner, so their options are checked when the windows are built)
+            opts = tuned_solver_options(name, settings.solver_options)
+            x = ca.MX.sym("x")
+            try:
+                if name == "ipopt":
+                    ca.nlpsol("bwim_check", "ipopt", {"x": x, "f": x * x}, opts)
+                else:
+                    ca.conic("bwim_check", name, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, opts)
+            except RuntimeError as exc:
+                raise ValueError(f"identification.mhe_solver_options = {_short(settings.solver_options)!s} "
+                                 f"({name}): {_one_line(exc)}") from None
+
+
 def study_from_dict(data: dict, source: Path) -> Study:
     """Validate a parsed study file; builds (and so validates) every scenario's problem."""
     from bwim.studies import cost323
-    from bwim.problem import problem_from_dict
-    from bwim.axle_groups import axle_groups
 
     data = dict(data)
     s = data.pop("study", None)
@@ -304,36 +447,13 @@ def study_from_dict(data: dict, source: Path) -> Study:
     from bwim.problem import read_toml
 
     base, _ = read_toml(problem_path, "study.problem")
-
-    grid = list(itertools.product(*[v for _, v in grid_leaves])) or [()]
-    scenarios, n_axles, n_groups = [], 0, 0
-    width = max(4, len(str(len(grid) * n_draws - 1)))
-    for g, point in enumerate(grid):
-        for r in range(n_draws):
-            index = g * n_draws + r
-            rng = np.random.default_rng([seed, index])
-            values = {k: copy.deepcopy(v) for (k, _), v in zip(grid_leaves, point)}
-            values.update({k: _draw(spec, rng) for k, spec in random_leaves})
-            scen = copy.deepcopy(base)
-            for k, v in values.items():
-                _set(scen, k, v)
-            sid = f"s{index:0{width}d}"
-            try:
-                problem = problem_from_dict(copy.deepcopy(scen), source=problem_path.resolve())
-            except ValueError as exc:
-                shown = ", ".join(f"{k} = {v!r}" for k, v in values.items())
-                raise ValueError(f"study: scenario {sid} ({shown}): {exc}") from None
-            if problem.crosses == "geometry":
-                raise ValueError(f"study.problem {problem_path}: the base problem has no vehicle or "
-                                 f"forces to simulate (axle geometry only)")
-            n_axles = max(n_axles, problem.n_axles)
-            n_groups = max(n_groups, sum(len(gr) > 1 for gr in axle_groups(problem)))
-            scenarios.append(Scenario(index, sid, values, scen, _digest(scen)))
+    scenarios = Scenarios(base, problem_path, seed, grid_leaves, random_leaves, n_draws)
+    first = scenarios.problem(scenarios[0])          # the rest when a run comes to them
+    check_methods(methods, first)
     return Study(name=name, source=source, problem_path=problem_path, seed=seed,
-                 scenarios=tuple(scenarios), methods=methods,
+                 scenarios=scenarios, methods=methods,
                  varied=tuple(k for k, _ in grid_leaves) + tuple(k for k, _ in random_leaves),
-                 test_conditions=test_conditions, environment=environment,
-                 n_axles=n_axles, n_groups=n_groups)
+                 test_conditions=test_conditions, environment=environment)
 
 
 def load_study(path) -> Study:
@@ -348,9 +468,8 @@ def load_study(path) -> Study:
 
 
 # ====================================================================== rows
-def columns(study: Study) -> list[str]:
-    """The CSV header of a study's results."""
-    n, g = study.n_axles, study.n_groups
+def columns(study: Study, n: int, g: int) -> list[str]:
+    """The CSV header of a study's results for ``n`` axles and ``g`` axle groups at most."""
     cols = ["scenario", "method", "estimator", "solver", "status", "scenario_hash", "options", "code"]
     cols += list(study.varied)
     cols += ["speed_m_s", "road", "roughness_Gd0_1e-6m3", "noise_level", "n_axles", "axle_groups"]
@@ -488,34 +607,46 @@ def read_rows(path) -> list[dict]:
     return out
 
 
-def _prepare_results(path: Path, study: Study) -> tuple[dict, list[str]]:
-    """Check an existing results file against the study, rewrite it without a cut line, and
-    return {(scenario, method): row} of the rows already done."""
-    header = columns(study)
+def _header_counts(header) -> tuple[int, int]:
+    """(axles, axle groups) a results header has columns for."""
+    return (sum(bool(re.fullmatch(r"true_N_\d+", c)) for c in header),
+            sum(bool(re.fullmatch(r"err_group_\d+", c)) for c in header))
+
+
+def _prepare_results(path: Path, study: Study, n_axles: int, n_groups: int) -> tuple[dict, list[str]]:
+    """Check an existing results file against the study, rewrite it without a cut line (with
+    columns for ``n_axles`` axles and ``n_groups`` groups, or the file's if more), and return
+    ({(scenario, method): row} of the rows already done, the header)."""
     if not path.exists():
+        header = columns(study, n_axles, n_groups)
         with path.open("w", newline="") as fh:
             csv.writer(fh).writerow(header)
         return {}, header
     with path.open(newline="") as fh:
-        first = next(csv.reader(fh), None)
-    if first != header:
+        first = next(csv.reader(fh), None) or []
+    had = _header_counts(first)
+    if first != columns(study, *had):
         raise ValueError(f"{path}: its columns are not this study's (another study, or a changed "
                          f"[random]/[grid]); use another --out or remove the file")
+    header = columns(study, max(n_axles, had[0]), max(n_groups, had[1]))
     rows = read_rows(path)
-    by_id = {s.id: s for s in study.scenarios}
     specs = {m.label: m for m in study.methods}
+    digests = {}
     done = {}
     for r in rows:
-        scen = by_id.get(r["scenario"])
-        if scen is not None and r["scenario_hash"] != scen.digest:
-            raise ValueError(f"{path}: scenario {r['scenario']} was computed for another problem "
-                             f"(hash {r['scenario_hash']}, the study now gives {scen.digest}: a changed "
+        sid = r["scenario"]
+        if sid not in digests:
+            i = study.scenarios.index_of(sid)
+            digests[sid] = None if i is None else study.scenarios[i].digest
+        if digests[sid] is not None and r["scenario_hash"] != digests[sid]:
+            raise ValueError(f"{path}: scenario {sid} was computed for another problem "
+                             f"(hash {r['scenario_hash']}, the study now gives {digests[sid]}: a changed "
                              f"seed, distribution or base problem); use another --out")
         spec = specs.get(r["method"])
         if spec is not None and r["options"] != spec.options_json:
             raise ValueError(f"{path}: method {r['method']!r} was run with options {r['options']}, the "
                              f"study now gives {spec.options_json}; use another label or --out")
-        done[(r["scenario"], r["method"])] = r
+        done[(sid, r["method"])] = r
     tmp = path.with_suffix(".csv.tmp")
     with tmp.open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=header)
@@ -523,6 +654,29 @@ def _prepare_results(path: Path, study: Study) -> tuple[dict, list[str]]:
         w.writerows(rows)
     os.replace(tmp, path)
     return done, header
+
+
+def check_scenarios(study: Study, n: int) -> tuple[int, int]:
+    """Validate the first ``n`` scenarios (their problems, and every method's settings for each:
+    a [random] or [grid] key may change the ``[identification]`` table) before a run's first
+    solve; returns the most axles and axle groups among them (the results' columns)."""
+    from bwim.axle_groups import axle_groups
+    from bwim.estimators.settings import settings_for
+
+    n_axles = n_groups = 0
+    for i in range(n):
+        scen = study.scenarios[i]
+        problem = study.scenarios.problem(scen)
+        if i:                                     # scenario 0's were checked by load_study in full
+            for j, m in enumerate(study.methods):
+                try:
+                    settings_for(m.method, problem, **m.options)
+                except ValueError as exc:
+                    raise ValueError(f"study: scenario {scen.id}: methods[{j}] ({m.label}): "
+                                     f"{_one_line(exc)}") from None
+        n_axles = max(n_axles, problem.n_axles)
+        n_groups = max(n_groups, sum(len(g) > 1 for g in axle_groups(problem)))
+    return n_axles, n_groups
 
 
 # ====================================================================== running
@@ -571,37 +725,14 @@ def _execute_local(tasks, workers: int, on_rows):
         for task in tasks:
             on_rows(run_scenario(task))
         return
-    import concurrent.futures as cf
-    import multiprocessing as mp
-    import signal
+    from bwim.studies.workers import run_in_processes
 
     saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
     for k in saved:
         os.environ.setdefault(k, "1")   # one BLAS thread a worker: the workers fill the cores
-    prev_term = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() else None
-
-    def _term(signum, frame):
-        raise KeyboardInterrupt
-
-    if prev_term is not None:
-        signal.signal(signal.SIGTERM, _term)
-    ex = cf.ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
     try:
-        futures = [ex.submit(run_scenario, t) for t in tasks]
-        for fut in cf.as_completed(futures):
-            on_rows(fut.result())
-    except BaseException:
-        for fut in futures if "futures" in locals() else []:
-            fut.cancel()
-        for p in list(getattr(ex, "_processes", {}).values()):
-            p.terminate()
-        ex.shutdown(wait=False, cancel_futures=True)
-        raise
-    else:
-        ex.shutdown(wait=True)
+        run_in_processes(run_scenario, tasks, workers, on_rows, describe=lambda t: f"scenario {t['scenario']}")
     finally:
-        if prev_term is not None:
-            signal.signal(signal.SIGTERM, prev_term)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -636,6 +767,11 @@ def run_study(study: Study, out, scheduler=None, workers: int | None = None, lim
               progress: bool = True, report: bool = True) -> StudyRun:
     """Run the missing rows of ``study`` into ``out``/results.csv, then write the report.
 
+    The scenarios to run (the first ``limit``) are checked (:func:`check_scenarios`) before
+    anything is written; ``out`` is locked for the run (:func:`bwim.studies.lock.locked`: a second
+    run into it raises :class:`~bwim.studies.lock.StudyLocked`).  SIGTERM, like Ctrl-C, raises
+    KeyboardInterrupt here after the workers are stopped; the rows written so far are kept.
+
     Parameters
     ----------
     study : Study
@@ -650,28 +786,41 @@ def run_study(study: Study, out, scheduler=None, workers: int | None = None, lim
         raise ValueError(f"--workers must be a non-negative integer, got {workers!r}")
     if workers is None:
         workers = os.cpu_count() or 1
-    client = _connect(scheduler) if scheduler is not None else None    # before any file is written
-    try:
-        return _run(study, Path(out), client, workers, limit, progress, report)
-    finally:
-        if client is not None and client is not scheduler:
-            client.close()
+    n = len(study.scenarios) if limit is None else min(int(limit), len(study.scenarios))
+    with interruptible():
+        shape = check_scenarios(study, n)                                   # --limit first, then validate
+        client = _connect(scheduler) if scheduler is not None else None    # before any file is written
+        try:
+            return _run(study, Path(out), client, workers, n, shape, progress, report)
+        finally:
+            if client is not None and client is not scheduler:
+                client.close()
 
 
-def _run(study, out, client, workers, limit, progress, report) -> StudyRun:
+def _run(study, out, client, workers, n, shape, progress, report) -> StudyRun:
     out.mkdir(parents=True, exist_ok=True)
-    scenarios = study.scenarios[:limit] if limit else study.scenarios
+    with locked(out):
+        return _run_locked(study, out, client, workers, n, shape, progress, report)
+
+
+def _run_locked(study, out, client, workers, n, shape, progress, report) -> StudyRun:
     methods = study.methods
     path = out / RESULTS_FILE
-    done, header = _prepare_results(path, study)
-    tasks = []
-    for s in scenarios:
-        todo = [(m.label, m.method, m.options) for m in methods if (s.id, m.label) not in done]
-        if todo:
-            tasks.append({"scenario": s.id, "hash": s.digest, "data": s.data, "values": s.values,
-                          "source": str(study.problem_path.resolve()), "methods": todo})
-    reused = sum((s.id, m.label) in done for s in scenarios for m in methods)
-    bar = _Progress(len(tasks), enabled=progress)
+    done, header = _prepare_results(path, study, *shape)
+    ids = [study.scenarios.id_of(i) for i in range(n)]
+    todo = [[m for m in methods if (sid, m.label) not in done] for sid in ids]
+    reused = sum(len(methods) - len(t) for t in todo)
+    source = str(study.problem_path.resolve())
+
+    def tasks():                      # made as the workers ask for them: one scenario's data at a time
+        for i, mine in enumerate(todo):
+            if mine:
+                s = study.scenarios[i]
+                yield {"scenario": s.id, "hash": s.digest, "data": s.data, "values": s.values,
+                       "source": source, "methods": [(m.label, m.method, m.options) for m in mine]}
+
+    n_tasks = sum(bool(t) for t in todo)
+    bar = _Progress(n_tasks, enabled=progress)
     counts = {"rows": 0}
     t0 = time.perf_counter()
     with path.open("a", newline="") as fh:
@@ -683,18 +832,18 @@ def _run(study, out, client, workers, limit, progress, report) -> StudyRun:
             counts["rows"] += len(rows)
             bar.update(len(rows))
 
-        if tasks:
+        if n_tasks:
             if client is not None:
-                _execute_dask(tasks, client, on_rows)
+                _execute_dask(list(tasks()), client, on_rows)
             else:
-                _execute_local(tasks, workers, on_rows)
+                _execute_local(tasks(), workers, on_rows)
     wall = time.perf_counter() - t0
     run = StudyRun(out=out, computed=counts["rows"], reused=reused, wall_time_s=wall,
                    workers=("dask" if client is not None else workers))
     if report:
         from bwim.studies.report import write_report
 
-        ids = {s.id for s in scenarios}
-        rows = [r for r in read_rows(path) if r["scenario"] in ids]
+        wanted = set(ids)
+        rows = [r for r in read_rows(path) if r["scenario"] in wanted]
         run.report, run.classes = write_report(study, rows, out, run)
     return run
