@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import itertools
 import json
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -243,3 +244,61 @@ def test_report_classes_are_cost323_of_the_rows(reference_run):
     report = (reference_run["out"] / "report.md").read_text()
     assert f"| static | gross weight | 3 | {expected.mean:+.2f} | {expected.std:.2f} |" in report
     assert f"**{expected.cls}**" in report
+
+
+@pytest.mark.parametrize("method_table, message", [
+    ('method = "dp"\nregularization = -1', r"methods\[2\].*identification.regularization .*-1"),
+    ('method = "static"\nlabel = "typo"\nsolvr = "ipopt"', r"methods\[2\].*'solvr' \(did you mean 'solver'\?\)"),
+    ('method = "static"\nlabel = "q"\nsolver = "sqpmethod"\nqpsol = "nosuch"', r"methods\[2\] \(q\): qpsol 'nosuch'"),
+    ('method = "static"\nlabel = "o"\nsolver_options = { nosuch = 1 }',
+     r"methods\[2\] \(o\): identification.solver_options = \{'nosuch': 1\} \(ipopt\): Unknown option: nosuch"),
+    ('method = "static"\nlabel = "i"\nsolver_options = { ipopt = { nosuch = 1 } }', r"No such IPOPT option: nosuch"),
+    ('method = "static"\nlabel = "b"\nweights = [1.0, 2.0]', r"methods\[2\] \(b\): weights \(B\) must be a \(3, 3\)"),
+    ('method = "static"\nlabel = "il"\ninfluence_lines = "no_such_lines.csv"', r"methods\[2\] \(il\): .*no_such_lines.csv"),
+    ('method = "mhe"\nsolver = "osqp"\nsolver_options = { osqp = { nosuch = 1 } }',
+     r"methods\[2\] \(mhe-osqp\): identification.mhe_solver_options"),
+])
+def test_bad_method_options_are_refused_before_the_first_scenario(tmp_path, method_table, message, capsys,
+                                                                  monkeypatch):
+    path = write_study(tmp_path, extra_methods="[[methods]]\n" + method_table + "\n")
+    simulated = []
+    monkeypatch.setattr(study, "_run_scenario", lambda task: simulated.append(task) or [])
+    with pytest.raises(ValueError, match=message):
+        study.load_study(path)
+    assert cli.main(["study", str(path), "--out", str(tmp_path / "o"), "--workers", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("bwim study: error: ") and "\n" not in err and len(err) < 600
+    assert not (tmp_path / "o").exists() and not simulated
+
+
+def test_limit_applies_before_validating_a_huge_study(tmp_path, monkeypatch):
+    text = STUDY.format(problem=REFERENCE.as_posix(), seed=3, extra_methods="").replace(
+        "scenarios = 6", "scenarios = 10000000")
+    path = tmp_path / "huge.toml"
+    path.write_text(text + '\n[grid]\nbridge.damping_ratio = [0.01, 0.02, 0.05]\n')
+    validated = []
+    real = study.Scenarios.problem
+    monkeypatch.setattr(study.Scenarios, "problem", lambda self, s: validated.append(s.index) or real(self, s))
+    s = study.load_study(path)
+    assert len(s.scenarios) == 30_000_000 and validated == [0]
+    run = study.run_study(s, tmp_path / "o", workers=0, limit=1, progress=False, report=False)
+    assert validated == [0, 0] and run.computed == 2
+    rows = rows_of(tmp_path / "o" / "results.csv")
+    assert [r["scenario"] for r in rows] == ["s00000000", "s00000000"]
+    # scenario ids, draws and the grid's order do not depend on how many are made
+    last = s.scenarios[-1]
+    assert last.id == "s29999999" and last.values["bridge.damping_ratio"] == 0.05
+    assert s.scenarios[10_000_000].values["bridge.damping_ratio"] == 0.02
+    assert s.scenarios.index_of(last.id) == 29_999_999 and s.scenarios.index_of("s0001") is None
+    rng = np.random.default_rng([3, 29_999_999])
+    assert last.values["vehicle.speed"] == rng.uniform(15.0, 30.0)
+
+
+def test_scenarios_are_the_grid_points_first_key_outermost_each_drawn_scenarios_times(tmp_path):
+    path = write_study(tmp_path)
+    path.write_text(path.read_text().replace("scenarios = 6", "scenarios = 2")
+                    + "\n[grid]\nbridge.elements = [10, 12]\nvehicle.cg_from_front_axle = [1.8, 2.0, 2.2]\n")
+    s = study.load_study(path)
+    points = [(sc.values["bridge.elements"], sc.values["vehicle.cg_from_front_axle"]) for sc in s.scenarios]
+    assert points == [p for p in itertools.product([10, 12], [1.8, 2.0, 2.2]) for _ in range(2)]
+    assert len({sc.digest for sc in s.scenarios}) == 12

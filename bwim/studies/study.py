@@ -63,12 +63,11 @@ scenario's problem in each row guard against mixing different studies).
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 import copy
 import csv
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 import hashlib
-import itertools
 import json
 import math
 import os
@@ -156,7 +155,7 @@ class Scenarios(Sequence):
         return int(m.group(1))
 
     def _draw(self, index: int) -> Scenario:
-        g, r = divmod(index, self.draws)
+        g = index // self.draws
         point = []
         for _, values in reversed(self.grid_leaves):      # mixed radix, the first key outermost
             g, j = divmod(g, len(values))

@@ -10,8 +10,10 @@ descriptor``, in about one interrupted run of four.)
 
 A worker dies with its parent: on Linux the kernel sends it SIGKILL when the parent ends
 (``prctl(PR_SET_PDEATHSIG)``); everywhere a daemon thread polls the parent's pid and exits when it
-changes (the fallback, and a guard against a parent that died before the signal was armed).  A
-worker ignores SIGINT: Ctrl-C reaches the whole process group, and the parent stops the workers.
+changes (the fallback, and a guard against a parent that died before the signal was armed).  Both
+are armed by the worker's first lines, before anything of bwim is imported: ``import bwim``
+(CasADi) takes seconds on a busy machine, and a parent killed then left its workers alive about
+7 s (measured on 2 shared cores; 0.4 s once armed first).  A worker ignores SIGINT: Ctrl-C reaches the whole process group, and the parent stops the workers.
 With the workers gone, multiprocessing's resource tracker sees its pipe close and exits too.
 
 :func:`interruptible` turns SIGTERM into KeyboardInterrupt once, and ignores further SIGINT/SIGTERM
@@ -32,6 +34,7 @@ PARENT_POLL_S = 0.5
 
 STOP_TIMEOUT_S = 3.0
 """How long an interrupted run waits for a terminated worker before killing it."""
+
 
 class WorkerDied(RuntimeError):
     """A worker process ended without returning its task's result."""
@@ -125,7 +128,8 @@ def _stop(procs, conns, graceful: bool) -> None:
     for c in conns:
         c.close()
     for p in procs:
-        p.close()
+        if not p.is_alive():
+            p.close()
 
 
 def run_in_processes(fn, tasks, n: int, on_result, describe=str) -> None:
