@@ -23,7 +23,8 @@ def simulate(problem: Problem, progress=None) -> Record:
     return measure(problem, simulate_crossing(problem, progress=progress))
 
 
-def identify(problem: Problem, record: Record, method: str = "static", settings=None, **options) -> Estimate:
+def identify(problem: Problem, record: Record, method: str = "static", settings=None, progress=None,
+             **options) -> Estimate:
     """Identify the axle weights (and loads) of the problem's vehicle from ``record``.
 
     Parameters
@@ -36,7 +37,14 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
         ``influence_lines``, ``regularization``, ``window``, ...); one that is not a setting of the
         method is a :class:`~bwim.estimators.settings.SettingKeyError` (a ValueError) naming it and
         the ones that are, before anything is built.
+    progress : ``progress(done, total, task)``, called as long solves advance (GCV over the
+        lambda grid, the MHE's windows; :mod:`bwim.progress`); default silent.
     """
+    if progress is not None:
+        from bwim.progress import reporting
+
+        with reporting(progress):
+            return identify(problem, record, method, settings, **options)
     settings = resolve(method, problem, settings, options)
     if method == "static":
         from bwim.estimators.static import identify_static

@@ -13,14 +13,18 @@ Units and signs: :mod:`bwim.conventions`.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 import csv
+import os
 from pathlib import Path
 import re
+import secrets
 
 import numpy as np
 
 from bwim.record import Record
-from bwim.validation import covers_interval, first_non_increasing
+from bwim.sizes import check_csv_file
+from bwim.validation import covers_interval, first_non_increasing, shorten, shown
 
 
 def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
@@ -32,11 +36,21 @@ def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
     or infinite value.
     """
     path = Path(path)
-    label = f"{what} {path}"
+    label = f"{what} {shorten(str(path))}"
     if not path.exists():
         raise FileNotFoundError(f"{label} does not exist")
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh))
+    if path.is_dir():
+        raise ValueError(f"{label} is a folder, not a file")
+    check_csv_file(path, what)
+    try:
+        # utf-8-sig: a leading byte-order mark (spreadsheets write one) is not part of the header
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{label} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                         f"{exc.start}): is it the right file?") from None
+    except csv.Error as exc:          # e.g. a NUL byte: a binary file that happens to decode
+        raise ValueError(f"{label}: not a CSV text file ({exc})") from None
     while rows and not any(c.strip() for c in rows[-1]):
         rows.pop()                                  # trailing blank lines
     if not rows:
@@ -45,16 +59,16 @@ def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
     if header and header[0].startswith("#"):
         header[0] = header[0].lstrip("#").strip()
     if any(not h for h in header):
-        raise ValueError(f"{label}: the header has an empty column name: {rows[0]!r}")
+        raise ValueError(f"{label}: the header has an empty column name: {shown(rows[0])}")
     dup = sorted({h for h in header if header.count(h) > 1})
     if dup:
-        raise ValueError(f"{label}: duplicate column(s) {', '.join(dup)} in the header")
+        raise ValueError(f"{label}: duplicate column(s) {shorten(', '.join(dup))} in the header")
     try:
         [float(h) for h in header]
     except ValueError:
         pass
     else:
-        raise ValueError(f"{label}: the first line must be a header of column names, got {rows[0]!r}")
+        raise ValueError(f"{label}: the first line must be a header of column names, got {shown(rows[0])}")
     data = np.empty((len(rows) - 1, len(header)))
     for r, row in enumerate(rows[1:]):
         line = r + 2
@@ -64,12 +78,12 @@ def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
             try:
                 data[r, c] = float(cell)
             except ValueError:
-                raise ValueError(f"{label}: column {header[c]!r}, line {line}: {cell.strip()!r} is "
+                raise ValueError(f"{label}: column {shown(header[c])}, line {line}: {shown(cell.strip())} is "
                                  f"not a number") from None
     bad = ~np.isfinite(data)
     if bad.any():
         r, c = np.argwhere(bad)[0]
-        raise ValueError(f"{label}: column {header[c]!r}, line {r + 2}: value {float(data[r, c])!r} is not "
+        raise ValueError(f"{label}: column {shown(header[c])}, line {r + 2}: value {float(data[r, c])!r} is not "
                          f"finite ({int(bad[:, c].sum())} such value(s) in that column)")
     return {h: data[:, c].copy() for c, h in enumerate(header)}
 
@@ -82,7 +96,8 @@ def numbered_columns(cols: dict, prefix: str, path, what: str) -> list[str]:
         if m:
             found[int(m.group(1))] = name
     if not found:
-        raise ValueError(f"{what} {path}: missing columns {prefix}1..{prefix}k (found: {', '.join(cols)})")
+        raise ValueError(f"{what} {shorten(str(path))}: missing columns {prefix}1..{prefix}k (found: "
+                         f"{shorten(', '.join(cols))})")
     missing = [f"{prefix}{i}" for i in range(1, max(found) + 1) if i not in found]
     if missing:
         raise ValueError(f"{what} {path}: missing column(s) {', '.join(missing)} (found: "
@@ -104,7 +119,8 @@ def increasing_column(cols: dict, name: str, path, what: str, unit: str = "", ro
 
 def _time_column(cols: dict, path, what: str, layout: str) -> np.ndarray:
     if "t" not in cols:
-        raise ValueError(f"{what} {path}: missing column 't' (expected {layout}; found: {', '.join(cols)})")
+        raise ValueError(f"{what} {shorten(str(path))}: missing column 't' (expected {layout}; found: "
+                         f"{shorten(', '.join(cols))})")
     return increasing_column(cols, "t", path, what, " s", rows="samples")
 
 
@@ -198,8 +214,34 @@ def read_truth(path, problem=None) -> Record:
                   info={"source": str(path)})
 
 
+@contextmanager
+def replacing(path):
+    """Write ``path`` atomically: yields a temporary path in the same folder (same suffix, so that
+    a writer choosing the format by the suffix still can), then renames it over ``path``
+    (``os.replace``).  A reader never sees a half-written file, and a failed write leaves the
+    old file (or none) and no temporary behind."""
+    path = Path(path)
+    # a fresh name, created by the writer itself (so the file gets the usual permissions)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text(path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`replacing`); returns the path."""
+    with replacing(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)
+
+
 def write_csv(path, columns: dict) -> None:
-    """Write equal-length 1-D arrays as a CSV with a header line, full double precision."""
+    """Write equal-length 1-D arrays as a CSV with a header line, full double precision,
+    atomically (:func:`replacing`)."""
     names = list(columns)
     data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
-    np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+    with replacing(path) as tmp:
+        np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")

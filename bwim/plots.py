@@ -26,10 +26,20 @@ def _pyplot():
     return plt
 
 
+def _savefig(fig, path, dpi: int) -> Path:
+    """Write ``fig`` to ``path`` atomically (:func:`bwim.io.replacing`): a failed or interrupted
+    write leaves no half-written PNG."""
+    from bwim.io import replacing
+
+    with replacing(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    return Path(path)
+
+
 def _save(plt, fig, path: Path, paths: list) -> None:
     """Lay out, write (120 dpi) and close ``fig``, adding ``path`` to ``paths``."""
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _savefig(fig, path, 120)
     plt.close(fig)
     paths.append(path)
 
@@ -152,7 +162,7 @@ def plot_fit(path, t, measured, fitted) -> Path:
     axes[0, 0].legend(loc="upper right")
     axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _savefig(fig, path, 120)
     plt.close(fig)
     return path
 
@@ -187,7 +197,7 @@ def plot_calibration(calibration, problem, path) -> Path:
     axes[-1, 0].set_xlabel("load position x [m]")
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=120)
+    _savefig(fig, path, 120)
     plt.close(fig)
     return path
 
@@ -217,7 +227,7 @@ def plot_sparsity(ex, path) -> Path:
     fig.suptitle(ex.title, fontsize=9)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    _savefig(fig, path, 110)
     plt.close(fig)
     return path
 
@@ -254,7 +264,7 @@ def plot_study_distributions(study, rows, path) -> Path:
     axes[0, 0].legend(fontsize=8)
     fig.suptitle("Error distributions per method")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _savefig(fig, path, 110)
     plt.close(fig)
     return path
 
@@ -307,7 +317,7 @@ def plot_study_against(study, rows, path, key, xlabel, categorical=False) -> Pat
         ax.set_xlabel(xlabel)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _savefig(fig, path, 110)
     plt.close(fig)
     return path
 
@@ -341,6 +351,6 @@ def plot_study_classes(study, classes, path) -> Path:
     fig.suptitle(f"COST 323 classes ({study.test_conditions}, environment {study.environment}); "
                  "dashed: class tolerances", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    _savefig(fig, path, 110)
     plt.close(fig)
     return path

@@ -33,7 +33,7 @@ from bwim.model.bridge import BridgeParameters
 from bwim.model.vehicle import (Articulation, Axle, HalfCar, MovingForce, RigidBody,
                       RigidBodyVehicle)
 from bwim.validation import (check_finite, check_finite_array, check_nonnegative,
-                         check_positive)
+                         check_positive, shorten, shown)
 
 
 def _is_int(value) -> bool:
@@ -43,7 +43,7 @@ def _is_int(value) -> bool:
 def _check_seed(name: str, value) -> None:
     # numpy.random.default_rng takes non-negative integers only
     if not _is_int(value) or value < 0:
-        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+        raise ValueError(f"{name} must be a non-negative integer, got {shown(value)}")
 
 
 @dataclass(frozen=True)
@@ -65,11 +65,11 @@ class RoadSettings:
             # and fail later in iso8608_road
             key = p.upper().removeprefix("ISO-")
             if key not in ISO8608_CLASSES:
-                raise ValueError(f"road.profile: unknown ISO 8608 class {p!r}; use smooth, "
+                raise ValueError(f"road.profile: unknown ISO 8608 class {shown(p)}; use smooth, "
                                  f"ISO-A..ISO-H or a CSV path")
             return
         if not p.lower().endswith(".csv"):
-            raise ValueError(f"road.profile: {p!r} is neither 'smooth', an ISO 8608 class "
+            raise ValueError(f"road.profile: {shown(p)} is neither 'smooth', an ISO 8608 class "
                              f"(ISO-A..ISO-H) nor a .csv file")
 
 
@@ -111,9 +111,9 @@ class SimulationSettings:
         check_nonnegative("simulation.tail", self.tail)
         if int(self.modes_resolved) != self.modes_resolved or self.modes_resolved < 1:
             raise ValueError(f"simulation.modes_resolved must be a positive integer, got "
-                             f"{self.modes_resolved!r}")
+                             f"{shown(self.modes_resolved)}")
         if self.backend not in ("casadi", "compiled"):
-            raise ValueError(f"simulation.backend must be 'casadi' or 'compiled', got {self.backend!r}")
+            raise ValueError(f"simulation.backend must be 'casadi' or 'compiled', got {shown(self.backend)}")
 
 
 @dataclass(frozen=True, init=False)
@@ -214,7 +214,7 @@ class Passage:
             forces = tuple(self.forces)
             if not forces or not all(isinstance(f, MovingForce) for f in forces):
                 raise ValueError(f"passage.forces must be a non-empty sequence of MovingForce, got "
-                                 f"{self.forces!r}")
+                                 f"{shown(self.forces)}")
             object.__setattr__(self, "forces", forces)
             own = [f.offset for f in forces]
         if self.axle_offsets is None:
@@ -226,10 +226,10 @@ class Passage:
             offsets = self.axle_offsets
         off = check_finite_array("passage.axle_offsets", offsets)
         if off.ndim != 1 or off.size == 0 or off[0] != 0 or np.any(np.diff(off) <= 0):
-            raise ValueError(f"passage: axle offsets must start at 0 and increase, got {off.tolist()}")
+            raise ValueError(f"passage: axle offsets must start at 0 and increase, got {shown(off.tolist())}")
         if own is not None and not np.array_equal(off, np.asarray(own, dtype=float)):
-            raise ValueError(f"passage.axle_offsets {off.tolist()} differ from the "
-                             f"{self.kind}'s {np.asarray(own, dtype=float).tolist()}")
+            raise ValueError(f"passage.axle_offsets {shown(off.tolist())} differ from the "
+                             f"{self.kind}'s {shown(np.asarray(own, dtype=float).tolist())}")
         object.__setattr__(self, "axle_offsets", tuple(float(o) for o in off))
 
     @property
@@ -290,7 +290,7 @@ class Problem:
     def __post_init__(self):
         pos = check_finite_array("sensors.positions", self.sensor_positions)
         if pos.ndim != 1 or pos.size == 0:
-            raise ValueError(f"sensors.positions must be a non-empty list, got {self.sensor_positions!r}")
+            raise ValueError(f"sensors.positions must be a non-empty list, got {shown(self.sensor_positions)}")
         for p in pos:
             if not 0.0 < p < self.bridge.span:
                 raise ValueError(f"sensors.positions: {p} m is outside the span (0, {self.bridge.span}) m")
@@ -298,7 +298,7 @@ class Problem:
         passages = self.passages
         if not isinstance(passages, (tuple, list)) or not passages \
                 or not all(isinstance(p, Passage) for p in passages):
-            raise ValueError(f"passages must be a non-empty sequence of Passage, got {passages!r}")
+            raise ValueError(f"passages must be a non-empty sequence of Passage, got {shown(passages)}")
         object.__setattr__(self, "passages", tuple(passages))
         kinds = [k for k in PASSAGE_KINDS if any(p.kind == k for p in passages)]
         if len(kinds) > 1:
@@ -368,20 +368,20 @@ def _take(section: dict, sec_name: str, key: str, default=..., kind=None):
     value = section.pop(key)
     if kind is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ValueError(f"{sec_name}.{key} must be a number, got {value!r}")
+            raise ValueError(f"{sec_name}.{key} must be a number, got {shown(value)}")
         if not math.isfinite(value):
-            raise ValueError(f"{sec_name}.{key} must be finite, got {value!r}")
+            raise ValueError(f"{sec_name}.{key} must be finite, got {shown(value)}")
         return float(value)
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{sec_name}.{key} must be an integer, got {value!r}")
+            raise ValueError(f"{sec_name}.{key} must be an integer, got {shown(value)}")
         return value
     return value
 
 
 def _no_leftovers(section: dict, sec_name: str):
     if section:
-        raise ValueError(f"problem: unknown key(s) in [{sec_name}]: {', '.join(sorted(section))}")
+        raise ValueError(f"problem: unknown key(s) in [{sec_name}]: {shorten(', '.join(sorted(section)))}")
 
 
 def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
@@ -458,7 +458,7 @@ def _vehicle_table(v: dict, data: dict, source: Path | None) -> Passage:
     if "axle_spacings" in v:
         spacings = check_finite_array("vehicle.axle_spacings", _take(v, "vehicle", "axle_spacings"))
         if spacings.ndim != 1 or np.any(spacings <= 0):
-            raise ValueError(f"vehicle.axle_spacings must be positive gaps, got {spacings.tolist()}")
+            raise ValueError(f"vehicle.axle_spacings must be positive gaps, got {shown(spacings.tolist())}")
         if any(k in v for k in _HALF_CAR_KEYS):
             raise ValueError("vehicle: give either the half-car parameters or axle_spacings, not both")
         _no_leftovers(v, "vehicle")
@@ -490,7 +490,7 @@ def vehicle_from_dict(table: dict, name: str):
         _no_leftovers(t, name)
         return HalfCar(**kwargs)
     if model != "rigid-bodies":
-        raise ValueError(f"{name}.model must be one of {', '.join(VEHICLE_MODELS)}, got {model!r}")
+        raise ValueError(f"{name}.model must be one of {', '.join(VEHICLE_MODELS)}, got {shown(model)}")
 
     def rows(key, cls, fields_, required=True):
         entries = _take(t, name, key, ... if required else [])
@@ -575,8 +575,15 @@ def _moving_forces(entries, source: Path | None) -> tuple[MovingForce, ...]:
             if not path.is_absolute() and source is not None:
                 path = source.parent / path
             if not path.exists():
-                raise ValueError(f"{name}.values: file {str(path)!r} does not exist")
-            table = np.genfromtxt(path, delimiter=",", names=True)
+                raise ValueError(f"{name}.values: file {shown(str(path))} does not exist")
+            try:
+                table = np.genfromtxt(path, delimiter=",", names=True, encoding="utf-8-sig")
+            except (ValueError, OSError) as exc:     # not text, a folder, ...
+                raise ValueError(f"{name}.values: {shown(str(path))} is not a readable CSV file "
+                                 f"({shorten(str(exc))})") from None
+            if table.dtype.names is None:
+                raise ValueError(f"{name}.values: {shown(str(path))} needs a header line and "
+                                 f"columns t and F_{j + 1}")
             col = f"F_{j + 1}"
             if "t" not in table.dtype.names or col not in table.dtype.names:
                 raise ValueError(f"{name}.values: {path} needs columns t and {col}")
@@ -593,15 +600,23 @@ def _moving_forces(entries, source: Path | None) -> tuple[MovingForce, ...]:
 
 def read_toml(path, kind: str) -> tuple[dict, Path]:
     """The tables of a TOML file of the given kind ("problem file", "study file", ...) and its
-    path; FileNotFoundError or a ValueError naming the file when it is missing or not TOML."""
+    path; FileNotFoundError or a ValueError naming the file when it is missing, a folder, not
+    UTF-8 text (a leading byte-order mark is accepted) or not TOML."""
     path = Path(path)
+    label = f"{kind} {shown(str(path))}"
     if not path.exists():
-        raise FileNotFoundError(f"{kind} {str(path)!r} does not exist")
+        raise FileNotFoundError(f"{label} does not exist")
+    if path.is_dir():
+        raise ValueError(f"{label} is a folder, not a file")
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh), path
+        text = path.read_bytes().decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{label} is not UTF-8 text (byte {exc.object[exc.start]:#04x} at "
+                         f"offset {exc.start}): is it the right file?") from None
+    try:
+        return tomllib.loads(text), path
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{kind} {path}: not valid TOML: {exc}") from None
+        raise ValueError(f"{label}: not valid TOML: {exc}") from None
 
 
 def load_problem(path) -> Problem:
@@ -610,4 +625,4 @@ def load_problem(path) -> Problem:
     try:
         return problem_from_dict(data, source=path.resolve())
     except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
+        raise ValueError(f"{shorten(str(path))}: {exc}") from None

@@ -56,7 +56,7 @@ def _runs():
             yield f"{path.stem}/{m}", argv
     cal = PROBLEMS / "calibration"
     yield "calibration", ["calibrate", str(cal / "partly_fixed.toml"), "--runs", str(cal / "runs.toml"),
-                          "--out", "{out}/calibration/IL.csv"]
+                          "--out", "{out}/calibration"]
 
 
 def run_all(out: Path) -> None:
@@ -64,8 +64,6 @@ def run_all(out: Path) -> None:
 
     for name, argv in _runs():
         argv = [a.replace("{out}", str(out)) for a in argv]
-        if argv[0] == "calibrate" and Path(argv[-1]).suffix == ".csv":
-            Path(argv[-1]).parent.mkdir(parents=True, exist_ok=True)
         rc = main(argv)
         print(f"{name}: exit {rc}", flush=True)
         if rc != 0:

@@ -450,7 +450,7 @@ def test_cli_calibrate_writes_a_line_identify_reads(tmp_path, noisy_runs, librar
     runs_path = _write_runs(tmp_path, noisy_runs)
     out = tmp_path / "cal" / "IL.csv"
     assert cli.main(["calibrate", str(PROBLEMS / "reference.toml"), "--runs", str(runs_path),
-                     "--out", str(out), "--plot"]) == 0
+                     "--out", str(out.parent), "--plot"]) == 0
     il = from_csv(out, n_sensors=3)
     truth = closed_form_values(X_DENSE, L, SENSORS)
     assert np.all(100 * np.max(np.abs(il(X_DENSE) - truth), axis=0) / truth.max(axis=0) < 3.0)
@@ -506,7 +506,7 @@ def test_runs_file_errors_name_the_file_run_and_key(tmp_path, noise_free_runs, c
     # the command line reports the same message and exits with 2
     runs_path.write_text(cases[0][0])
     assert cli.main(["calibrate", str(PROBLEMS / "reference.toml"), "--runs", str(runs_path),
-                     "--out", str(tmp_path / "IL.csv")]) == 2
+                     "--out", str(tmp_path / "cal")]) == 2
     assert "axle_count = 3" in capsys.readouterr().err
 
 
@@ -518,7 +518,7 @@ def test_example_calibrates_the_partly_fixed_line(tmp_path):
     assert 0.5 * EI / L <= k <= 2 * EI / L
     out = tmp_path / "IL.csv"
     assert cli.main(["calibrate", str(problem_path), "--runs",
-                     str(PROBLEMS / "calibration" / "runs.toml"), "--out", str(out)]) == 0
+                     str(PROBLEMS / "calibration" / "runs.toml"), "--out", str(tmp_path)]) == 0
     il = from_csv(out, n_sensors=3)
     truth = spring_supported_line(X_DENSE, problem.sensor_positions, k)
     err = 100 * np.max(np.abs(il(X_DENSE) - truth), axis=0) / truth.max(axis=0)

@@ -9,6 +9,11 @@ Outputs in ``--out DIR``:
   per axle, then gross), and, for methods that identify loads, ``load_errors_percent`` (Eq. 3.86).
 * ``fit.csv``: ``t``, the measured ``M_j`` and the fitted ``Mfit_j`` [N m].
 * ``loads.csv``: ``t``, ``P_1..P_n`` [N], when the method identifies time-varying loads.
+* with ``--plot``: ``fit.png``, ``loads.png``, ``gcv.png`` or ``lcurve.png``.
+
+A rerun removes the previous run's outputs first; each file is written atomically and
+``summary.json`` last (:mod:`bwim.cli.outputs`).  Long solves (GCV over the lambda grid, the
+MHE's windows) report their progress on stderr (:mod:`bwim.cli.progress`).
 
 The same path as the Python API: :func:`bwim.io.read_measurements` then
 :func:`bwim.api.identify`.  Only the options given on the command line are passed on, so each
@@ -62,42 +67,78 @@ def summary_dict(estimate, extra: dict | None = None) -> dict:
 
 def add_parser(sub) -> None:
     """The ``bwim identify`` subcommand and its arguments."""
-    p = sub.add_parser("identify", help="identify axle weights / loads from measured moments")
+    from bwim.estimators.mhe import DEFAULT_WINDOW_MAX, DEFAULT_WINDOW_S
+    from bwim.estimators.settings import (DEFAULT_LAMBDA_GRID, LAMBDA_RULES, MHE_DEFAULT_SOLVER,
+                                          MHE_SOLVERS, STATIC_SOLVERS)
+
+    p = sub.add_parser("identify", help="identify axle weights / loads from measured moments",
+                       description="Identify the axle weights (and, by Method II, the time-varying "
+                                   "axle loads) of the problem's vehicle from a measured record.")
     p.add_argument("problem", help="problem file (TOML)")
-    p.add_argument("--measurements", required=True, help="CSV t, M_1..M_k")
-    p.add_argument("--method", default="static", choices=["static", "dp", "dp-usc", "mhe"])
-    p.add_argument("--solver", default=None, help="solver name (method dependent)")
-    p.add_argument("--truth", default=None, help="truth.csv from bwim simulate, for errors")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--plot", action="store_true", help="write PNG figures")
-    p.add_argument("--influence-lines", default=None, help="CSV x, IL_1..IL_k (Method I)")
+    p.add_argument("--measurements", required=True, help="CSV t, M_1..M_k (time [s], moments [N m])")
+    p.add_argument("--method", default="static", choices=METHOD_CHOICES,
+                   help="static: Method I, constant weights from influence lines (default); "
+                        "dp: Method II, Tikhonov by dynamic programming; dp-usc: dp with the "
+                        "updated static component; mhe: Method II as a moving-horizon estimator")
+    p.add_argument("--solver", default=None,
+                   help=f"static: {' or '.join(STATIC_SOLVERS)} (default {STATIC_SOLVERS[0]}); "
+                        f"mhe: {', '.join(MHE_SOLVERS)} (default {MHE_DEFAULT_SOLVER}); dp and "
+                        f"dp-usc have no solver choice")
+    p.add_argument("--truth", default=None, help="truth.csv from bwim simulate, for the errors")
+    p.add_argument("--out", required=True,
+                   help="output folder: summary.json, fit.csv, loads.csv (Method II), the PNGs "
+                        "(a rerun replaces the previous run's files)")
+    p.add_argument("--plot", action="store_true",
+                   help="also write fit.png, loads.png and gcv.png / lcurve.png (default: none)")
+    p.add_argument("--influence-lines", default=None,
+                   help="static only: fe (the FE beam's lines, default), closed-form (Eq. 3.56, "
+                        "simple supports) or a CSV x, IL_1..IL_k (e.g. from bwim calibrate)")
+    lo, hi = DEFAULT_LAMBDA_GRID[0], DEFAULT_LAMBDA_GRID[-1]
     p.add_argument("--lambda", dest="regularization", default=None,
-                   help="regularisation: a number, gcv or lcurve (Method II)")
-    p.add_argument("--modes", type=int, default=None, help="modes kept (Method II); 0 = all FE DOFs")
-    p.add_argument("--window", type=int, default=None, help="samples per horizon (MHE)")
+                   help=f"Method II: a positive number (the dimensionless lambda), or "
+                        f"{' or '.join(LAMBDA_RULES)} to choose it over {len(DEFAULT_LAMBDA_GRID)} "
+                        f"values {lo:g}..{hi:g} (default gcv)")
+    p.add_argument("--modes", type=int, default=None,
+                   help="Method II: modes kept in the model; 0 = all FE DOFs (default 0)")
+    p.add_argument("--window", type=int, default=None,
+                   help=f"mhe: samples per horizon, at least 2 (default {DEFAULT_WINDOW_S:g} s of "
+                        f"samples, at most {DEFAULT_WINDOW_MAX})")
     p.set_defaults(func=run)
+
+
+METHOD_CHOICES = ("static", "dp", "dp-usc", "mhe")
+
+OUTPUTS = ("fit.csv", "loads.csv", "fit.png", "loads.png", "lcurve.png", "gcv.png", "summary.json")
+"""The files ``bwim identify`` writes into ``--out`` (the PNGs with ``--plot``)."""
 
 
 def run(args) -> int:
     """Run ``bwim identify`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
     from bwim import api
     from bwim.axle_groups import SEPARABLE_CORRELATION
-    from bwim.io import write_csv
+    from bwim.cli.outputs import OutputFolder
+    from bwim.cli.progress import Progress
+    from bwim.progress import reporting
+    from bwim.io import write_csv, write_text
     from bwim.io import read_measurements, read_truth
     from bwim.scoring import estimate_load_errors, group_report, on_times, true_axle_weights
     from bwim.scoring import weight_error_percent
     from bwim.problem import load_problem
     from bwim.estimators.settings import settings_for
 
+    # the previous run's outputs go first: a rerun that fails leaves none of them behind
+    out = OutputFolder(args.out, OUTPUTS, inputs=[args.problem, args.measurements,
+                                                  getattr(args, "truth", None),
+                                                  getattr(args, "influence_lines", None)])
     problem = load_problem(args.problem)
     options = estimator_options(args)
     settings_for(args.method, problem, **options)     # refuse a bad option before reading any data
     record = read_measurements(args.measurements, problem)
     truth = read_truth(args.truth, problem) if getattr(args, "truth", None) else None
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out.create()                                      # an unusable --out fails before the solve
 
-    estimate = api.identify(problem, record, method=args.method, **options)
+    with reporting(Progress(args.method)):           # GCV's lambdas, the MHE's windows on stderr
+        estimate = api.identify(problem, record, method=args.method, **options)
 
     extra = {"problem": str(args.problem), "measurements": str(args.measurements),
              "samples": record.n_samples, "sampling_rate_Hz": record.sampling_rate}
@@ -111,32 +152,34 @@ def run(args) -> int:
             extra["load_errors_percent"] = load_errors.tolist()
     extra.update(group_report(problem, estimate, true_w if truth is not None else None))
     summary = summary_dict(estimate, extra)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False))
+    text = json.dumps(summary, indent=2, allow_nan=False)    # a bad value fails before any file
 
     t = record.t if estimate.t is None else np.asarray(estimate.t)
-    written = [out / "summary.json"]
-    if estimate.fitted_moments is not None:
-        measured = on_times(record.t, record.measured_moments, t)
-        fitted = np.asarray(estimate.fitted_moments, dtype=float)
-        cols = {"t": t}
-        cols.update({f"M_{j + 1}": measured[:, j] for j in range(measured.shape[1])})
-        cols.update({f"Mfit_{j + 1}": fitted[:, j] for j in range(fitted.shape[1])})
-        write_csv(out / "fit.csv", cols)
-        written.append(out / "fit.csv")
-    if estimate.loads is not None:
-        loads = np.asarray(estimate.loads, dtype=float)
-        cols = {"t": t}
-        cols.update({f"P_{i + 1}": loads[:, i] for i in range(loads.shape[1])})
-        write_csv(out / "loads.csv", cols)
-        written.append(out / "loads.csv")
-    if getattr(args, "plot", False) and estimate.fitted_moments is not None:
-        from bwim.plots import plot_fit
+    written = [out.file("summary.json")]
+    with out.writing():
+        if estimate.fitted_moments is not None:
+            measured = on_times(record.t, record.measured_moments, t)
+            fitted = np.asarray(estimate.fitted_moments, dtype=float)
+            cols = {"t": t}
+            cols.update({f"M_{j + 1}": measured[:, j] for j in range(measured.shape[1])})
+            cols.update({f"Mfit_{j + 1}": fitted[:, j] for j in range(fitted.shape[1])})
+            write_csv(out.file("fit.csv"), cols)
+            written.append(out.file("fit.csv"))
+        if estimate.loads is not None:
+            loads = np.asarray(estimate.loads, dtype=float)
+            cols = {"t": t}
+            cols.update({f"P_{i + 1}": loads[:, i] for i in range(loads.shape[1])})
+            write_csv(out.file("loads.csv"), cols)
+            written.append(out.file("loads.csv"))
+        if getattr(args, "plot", False) and estimate.fitted_moments is not None:
+            from bwim.plots import plot_fit
 
-        written.append(plot_fit(out / "fit.png", t, measured, fitted))
-    if getattr(args, "plot", False):
-        from bwim.plots import plot_estimate_extras   # loads vs truth, L-curve / GCV curve
+            written.append(plot_fit(out.file("fit.png"), t, measured, fitted))
+        if getattr(args, "plot", False):
+            from bwim.plots import plot_estimate_extras   # loads vs truth, L-curve / GCV curve
 
-        written += plot_estimate_extras(out, estimate, truth)
+            written += plot_estimate_extras(out.path, estimate, truth)
+        write_text(out.file("summary.json"), text)       # last: the run is complete
 
     weights = ", ".join(f"{w / 1e3:.2f}" for w in estimate.axle_weights)
     print(f"{estimate.method} ({estimate.solver}, {estimate.solver_status}, {estimate.iterations} "

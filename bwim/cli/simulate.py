@@ -1,52 +1,49 @@
 """``bwim simulate PROBLEM.toml --out DIR [--plot]``: simulate the crossing and its record.
 
 Writes ``truth.csv`` (``t``, axle positions ``x_i``, axle forces ``P_i`` [N], moments ``M_j``
-[N m]), ``measurements.csv`` (``t``, the measured ``M_j``) and ``summary.json``; with ``--plot``
-the figures of :func:`bwim.plots.plot_record`.
+[N m]), ``measurements.csv`` (``t``, the measured ``M_j``), with ``--plot`` the figures of
+:func:`bwim.plots.plot_record`, and last ``summary.json`` (:mod:`bwim.cli.outputs`: a rerun
+removes the previous run's files first, each file is written atomically).
 """
 from __future__ import annotations
 
 import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
+from bwim.cli.outputs import OutputFolder
+from bwim.cli.progress import Progress
 
-def _progress_printer(label: str):
-    """A ``progress(done, total)`` callback printing ``label: NN %`` to stderr every 10 %."""
-    state = {"last": -1}
-
-    def report(done: int, total: int):
-        pct = int(100 * done / max(total, 1))
-        if pct // 10 != state["last"] // 10 or done == total:
-            state["last"] = pct
-            print(f"\r{label}: {pct:3d} %", end="" if done < total else "\n", file=sys.stderr, flush=True)
-
-    return report
+OUTPUTS = ("truth.csv", "measurements.csv", "axle_forces.png", "moments.png", "summary.json")
+"""The files ``bwim simulate`` writes into ``--out`` (the PNGs with ``--plot``)."""
 
 
 def add_parser(sub) -> None:
     """The ``bwim simulate`` subcommand and its arguments."""
-    p = sub.add_parser("simulate", help="simulate a vehicle crossing and its strain-gauge record")
+    p = sub.add_parser("simulate", help="simulate a vehicle crossing and its strain-gauge record",
+                       description="Simulate the problem's crossing (the coupled vehicle-bridge "
+                                   "system) and its gauge record with noise.")
     p.add_argument("problem", help="problem file (TOML)")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--plot", action="store_true", help="write PNG figures")
+    p.add_argument("--out", required=True,
+                   help="output folder: truth.csv, measurements.csv, summary.json (a rerun "
+                        "replaces the previous run's files)")
+    p.add_argument("--plot", action="store_true",
+                   help="also write axle_forces.png and moments.png (default: no figures)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     """Run ``bwim simulate`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
     from bwim import api
-    from bwim.io import write_csv
+    from bwim.io import write_csv, write_text
     from bwim.problem import load_problem
 
+    out = OutputFolder(args.out, OUTPUTS, inputs=[args.problem])
     problem = load_problem(args.problem)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    record = api.simulate(problem, progress=_progress_printer("simulate"))
+    record = api.simulate(problem, progress=Progress("simulate", final=True))
     run_time = time.perf_counter() - t0
 
     n_axles = record.axle_positions.shape[1]
@@ -55,10 +52,8 @@ def run(args) -> int:
     truth.update({f"x_{i + 1}": record.axle_positions[:, i] for i in range(n_axles)})
     truth.update({f"P_{i + 1}": record.axle_forces[:, i] for i in range(n_axles)})
     truth.update({f"M_{j + 1}": record.moments[:, j] for j in range(k)})
-    write_csv(out / "truth.csv", truth)
     meas = {"t": record.t}
     meas.update({f"M_{j + 1}": record.measured_moments[:, j] for j in range(k)})
-    write_csv(out / "measurements.csv", meas)
 
     static = record.static_axle_loads
     peak = np.max(record.moments, axis=0)
@@ -79,14 +74,19 @@ def run(args) -> int:
         "build_time_s": record.info["build_time"],
         "run_time_s": run_time,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    text = json.dumps(summary, indent=2)
+    out.create()
+    with out.writing():
+        write_csv(out.file("truth.csv"), truth)
+        write_csv(out.file("measurements.csv"), meas)
+        if args.plot:
+            from bwim.plots import plot_record
+
+            plot_record(record, out.path)
+        write_text(out.file("summary.json"), text)        # last: the run is complete
     if summary["negative_axle_force"]:
         print("warning: an axle force went negative (the wheel would leave the road); the linear "
               "model reports it unclipped", file=sys.stderr)
-    if args.plot:
-        from bwim.plots import plot_record
-
-        plot_record(record, out)
-    print(f"wrote {out / 'truth.csv'}, {out / 'measurements.csv'}, {out / 'summary.json'} "
-          f"({record.n_samples} samples, {run_time:.2f} s)")
+    print(f"wrote {out.path / 'truth.csv'}, {out.path / 'measurements.csv'}, "
+          f"{out.path / 'summary.json'} ({record.n_samples} samples, {run_time:.2f} s)")
     return 0

@@ -53,6 +53,7 @@ import scipy.linalg
 from scipy.interpolate import CubicSpline
 
 from bwim.estimate import Estimate, LambdaSelection, SolveError, SolverReport, USCReport
+from bwim.progress import report
 from bwim.model.statespace import Stages, StateSpaceModel, loads_at_samples
 from bwim.threads import single_threaded
 from bwim.estimators.method_two import record_model
@@ -609,7 +610,10 @@ def select_lambda(model: StateSpaceModel, stages: Stages, moments, settings: Met
     if not isinstance(rule, str):
         return LambdaSelection(rule="given", chosen=float(rule), time_s=0.0)
     grid = np.asarray(settings.lambda_grid, dtype=float)
-    points = [evaluate_lambda(model, stages, moments, lam, usc_fixed_point=usc_fixed_point) for lam in grid]
+    points = []
+    for lam in grid:
+        points.append(evaluate_lambda(model, stages, moments, lam, usc_fixed_point=usc_fixed_point))
+        report(len(points), grid.size, f"{rule} over the lambda grid")
     if rule == "gcv":
         lam = points[int(np.argmin([p.gcv for p in points]))].lam
     else:

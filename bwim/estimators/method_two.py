@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from bwim.estimators.settings import MethodTwoSettings
+from bwim.sizes import check_method_two
 from bwim.model.statespace import Stages, StateSpaceModel, model_for_problem, record_stages, uniform_record
 
 
@@ -46,6 +47,8 @@ def record_model(problem, record, settings: MethodTwoSettings, samples=None) -> 
     ``samples``), build (or reuse) the model and its stages; a ValueError if an axle never
     reaches the span within the record."""
     t, z, h = uniform_record(problem, record) if samples is None else samples
+    # refuse a model and record that cannot fit in memory or time, before building anything
+    check_method_two(problem, t.size, settings, "mhe" if hasattr(settings, "window") else "dp")
     t0 = time.perf_counter()
     model = model_for_problem(problem, h, modes=settings.modes, static_correction=settings.static_correction,
                               coordinates=settings.coordinates)

@@ -27,7 +27,7 @@ import numpy as np
 
 from bwim.influence import InfluenceLines
 from bwim.model.statespace import LOAD_POSITIONS
-from bwim.validation import check_finite_array, check_nonnegative, check_positive
+from bwim.validation import check_finite_array, check_nonnegative, check_positive, shown
 
 # ====================================================================== vocabularies
 STATIC_SOLVERS = ("ipopt", "sqpmethod")
@@ -85,20 +85,20 @@ def check_bool(name: str, value) -> bool:
     """True or false; a ValueError naming ``identification.<name>`` otherwise."""
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
-    raise ValueError(f"identification.{name} must be true or false, got {value!r}")
+    raise ValueError(f"identification.{name} must be true or false, got {shown(value)}")
 
 
 def check_choice(name: str, value, choices) -> str:
     if not isinstance(value, str) or value not in choices:
         raise ValueError(f"identification.{name} must be one of {', '.join(map(repr, choices))}, "
-                         f"got {value!r}")
+                         f"got {shown(value)}")
     return value
 
 
 def check_lambda(value) -> float | str:
     """A positive lambda, or "gcv" / "lcurve"; a ValueError naming the field otherwise."""
     wrong = (f"identification.regularization (lambda) must be a positive number, 'gcv' or 'lcurve', "
-             f"got {value!r}")
+             f"got {shown(value)}")
     if isinstance(value, str):
         v = value.strip().lower()
         if v in LAMBDA_RULES:
@@ -111,7 +111,7 @@ def check_lambda(value) -> float | str:
     except (TypeError, ValueError):
         raise ValueError(wrong) from None
     if not (math.isfinite(lam) and lam > 0):
-        raise ValueError(f"identification.regularization (lambda) must be a positive number, got {value!r}")
+        raise ValueError(f"identification.regularization (lambda) must be a positive number, got {shown(value)}")
     return lam
 
 
@@ -122,7 +122,7 @@ def check_lambda_grid(value) -> tuple[float, ...]:
     except (TypeError, ValueError):
         grid = np.zeros(0)
     if grid.ndim != 1 or grid.size < 5 or not np.all(np.isfinite(grid)) or np.any(grid <= 0):
-        raise ValueError(f"identification.lambda_grid must be at least 5 positive numbers, got {value!r}")
+        raise ValueError(f"identification.lambda_grid must be at least 5 positive numbers, got {shown(value)}")
     return tuple(float(v) for v in np.sort(grid))
 
 
@@ -135,12 +135,12 @@ def check_samples(name: str, value, minimum: int) -> int | str:
         except ValueError:
             sec = None
         if sec is None:
-            raise ValueError(f"identification.{name} must be samples or seconds like '0.25 s', got {value!r}")
+            raise ValueError(f"identification.{name} must be samples or seconds like '0.25 s', got {shown(value)}")
         if not (math.isfinite(sec) and sec > 0):
-            raise ValueError(f"identification.{name} must be positive, got {value!r}")
+            raise ValueError(f"identification.{name} must be positive, got {shown(value)}")
         return value
     if not _is_whole(value):
-        raise ValueError(f"identification.{name} must be an integer number of samples, got {value!r}")
+        raise ValueError(f"identification.{name} must be an integer number of samples, got {shown(value)}")
     if value < minimum:
         raise ValueError(f"identification.{name} must be at least {minimum} sample{'s' * (minimum > 1)}, "
                          f"got {int(value)}")
@@ -151,7 +151,7 @@ def _check_options(name: str, value):
     if value is None:
         return None
     if not isinstance(value, dict):
-        raise ValueError(f"identification.{name} must be a table, got {value!r}")
+        raise ValueError(f"identification.{name} must be a table, got {shown(value)}")
     return copy.deepcopy(value)        # the settings own their copy
 
 
@@ -189,7 +189,7 @@ class StaticSettings:
 
     def __post_init__(self):
         if not isinstance(self.solver, str) or self.solver not in STATIC_SOLVERS:
-            raise ValueError(f"identification.solver = {self.solver!r} is not a Method I solver; the solver "
+            raise ValueError(f"identification.solver = {shown(self.solver)} is not a Method I solver; the solver "
                              f"must be one of {', '.join(STATIC_SOLVERS)} (the MHE's is identification.mhe_solver)")
         _set(self, "weight_cap", check_positive("identification.weight_cap", self.weight_cap))
         if self.bounds is not None:
@@ -197,14 +197,14 @@ class StaticSettings:
         il = self.influence_lines
         if not (il is None or isinstance(il, (str, Path, InfluenceLines))):
             raise ValueError(f"identification.influence_lines must be None, 'fe', 'closed-form', a CSV path "
-                             f"or InfluenceLines, got {il!r}")
+                             f"or InfluenceLines, got {shown(il)}")
         if self.weights is not None:
             b = check_finite_array("identification.weights (B)", self.weights)
             if b.ndim not in (1, 2):
-                raise ValueError(f"identification.weights (B) must be a matrix or its diagonal, got {self.weights!r}")
+                raise ValueError(f"identification.weights (B) must be a matrix or its diagonal, got {shown(self.weights)}")
             _set(self, "weights", tuple(map(tuple, b.tolist())) if b.ndim == 2 else tuple(b.tolist()))
         if not isinstance(self.qpsol, str) or not self.qpsol:
-            raise ValueError(f"identification.qpsol must be the name of a CasADi QP solver, got {self.qpsol!r}")
+            raise ValueError(f"identification.qpsol must be the name of a CasADi QP solver, got {shown(self.qpsol)}")
         _set(self, "solver_options", _check_options("solver_options", self.solver_options))
 
 
@@ -213,17 +213,17 @@ def _check_bounds_pair(bounds):
         lower, upper = bounds
     except (TypeError, ValueError):
         raise ValueError(f"identification.bounds must be a pair (lower, upper) of numbers or of one "
-                         f"value an axle [N], got {bounds!r}") from None
+                         f"value an axle [N], got {shown(bounds)}") from None
     out = []
     for name, b in (("lower", lower), ("upper", upper)):
         try:
             arr = np.asarray(b, dtype=float)
         except (TypeError, ValueError):
             raise ValueError(f"identification.bounds: {name} must be a number or one number an axle "
-                             f"[N], got {b!r}") from None
+                             f"[N], got {shown(b)}") from None
         if arr.ndim > 1 or isinstance(b, (str, bool)) or np.any(np.isnan(arr)):
             raise ValueError(f"identification.bounds: {name} must be a number or one number an axle "
-                             f"[N], not NaN, got {b!r}")
+                             f"[N], not NaN, got {shown(b)}")
         out.append(float(arr) if arr.ndim == 0 else tuple(arr.tolist()))
     return tuple(out)
 
@@ -258,7 +258,7 @@ class MethodTwoSettings:
         _set(self, "regularization", check_lambda(self.regularization))
         _set(self, "lambda_grid", check_lambda_grid(self.lambda_grid))
         if not _is_whole(self.modes) or self.modes < 0:
-            raise ValueError(f"identification.modes must be a non-negative integer, got {self.modes!r}")
+            raise ValueError(f"identification.modes must be a non-negative integer, got {shown(self.modes)}")
         _set(self, "modes", int(self.modes))
         _set(self, "static_correction", check_bool("static_correction", self.static_correction))
         check_choice("load_position", self.load_position, LOAD_POSITIONS)
@@ -286,7 +286,7 @@ class DPSettings(MethodTwoSettings):
         _set(self, "usc_tolerance", check_positive("identification.usc_tolerance", self.usc_tolerance))
         if not _is_whole(self.usc_max_iterations) or self.usc_max_iterations < 1:
             raise ValueError(f"identification.usc_max_iterations must be a positive integer, "
-                             f"got {self.usc_max_iterations!r}")
+                             f"got {shown(self.usc_max_iterations)}")
         _set(self, "usc_max_iterations", int(self.usc_max_iterations))
         check_choice("usc_acceleration", self.usc_acceleration, USC_ACCELERATIONS)
 
@@ -334,16 +334,16 @@ class MHESettings(MethodTwoSettings):
         if self.step is not None:
             _set(self, "step", check_samples("mhe_step", self.step, 1))
         if not isinstance(self.solver, str):
-            raise ValueError(f"identification.mhe_solver must be a string, got {self.solver!r}")
+            raise ValueError(f"identification.mhe_solver must be a string, got {shown(self.solver)}")
         name = self.solver.strip().lower()
         if name not in MHE_SOLVERS:
-            raise ValueError(f"identification.mhe_solver: unknown MHE solver {self.solver!r}; use one of "
+            raise ValueError(f"identification.mhe_solver: unknown MHE solver {shown(self.solver)}; use one of "
                              f"{', '.join(MHE_SOLVERS)}")
         _set(self, "solver", name)
         if self.formulation is not None:
             check_choice("mhe_formulation", self.formulation, MHE_FORMULATIONS)
             if self.formulation not in MHE_SOLVER_FORMULATIONS[name]:
-                raise ValueError(f"identification.mhe_formulation = {self.formulation!r} does not suit {name} "
+                raise ValueError(f"identification.mhe_formulation = {shown(self.formulation)} does not suit {name} "
                                  f"(use {', '.join(MHE_SOLVER_FORMULATIONS[name])})")
         check_choice("mhe_regularization", self.mhe_regularization, MHE_REGULARIZATIONS)
         _set(self, "arrival_cost", check_bool("arrival_cost", self.arrival_cost))
@@ -410,7 +410,7 @@ def check_options(method: str, options: dict) -> None:
 
 def settings_class(method: str):
     if method not in SETTINGS:
-        raise ValueError(f"identify: method must be one of {', '.join(METHODS)}, got {method!r}")
+        raise ValueError(f"identify: method must be one of {', '.join(METHODS)}, got {shown(method)}")
     return SETTINGS[method]
 
 

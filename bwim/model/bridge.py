@@ -25,7 +25,7 @@ import numpy as np
 import scipy.linalg
 
 from bwim.cache import StructureCache
-from bwim.validation import check_positive, check_finite_array
+from bwim.validation import check_positive, check_finite_array, shown
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,8 @@ class BridgeParameters:
         k_r [N m/rad] of a rotational spring at each support (left, right); 0 (default) is a
         pin, a large value approaches a clamp.
     support_vertical_stiffness : float or (float, float)
-        k_v [N/m] of a vertical spring at each support; ``inf`` (default) is a rigid support.
+        k_v [N/m] of a vertical spring at each support, positive; ``inf`` (default) is a rigid
+        support.
     """
 
     span: float
@@ -65,20 +66,26 @@ class BridgeParameters:
         check_positive("bridge.flexural_rigidity", self.flexural_rigidity)
         check_positive("bridge.mass_per_length", self.mass_per_length)
         if isinstance(self.elements, bool) or not isinstance(self.elements, (int, np.integer)):
-            raise ValueError(f"bridge.elements must be an integer, got {self.elements!r}")
+            raise ValueError(f"bridge.elements must be an integer, got {shown(self.elements)}")
         if self.elements < 2:
             raise ValueError(f"bridge.elements must be at least 2, got {self.elements}")
         ratios = np.atleast_1d(check_finite_array("bridge.damping_ratio", self.damping_ratio))
         if ratios.ndim != 1:
             raise ValueError(f"bridge.damping_ratio must be a number or a flat list, "
-                             f"got {self.damping_ratio!r}")
+                             f"got {shown(self.damping_ratio)}")
         if ratios.size == 0 or np.any(ratios < 0) or np.any(ratios >= 1):
             raise ValueError(
-                f"bridge.damping_ratio must be in [0, 1) for every mode, got {self.damping_ratio!r}")
+                f"bridge.damping_ratio must be in [0, 1) for every mode, got {shown(self.damping_ratio)}")
         if not isinstance(self.damping_ratio, (int, float)):
             object.__setattr__(self, "damping_ratio", tuple(float(r) for r in ratios))
         for name in ("support_rotational_stiffness", "support_vertical_stiffness"):
             object.__setattr__(self, name, _support_pair(f"bridge.{name}", getattr(self, name)))
+        if 0.0 in self.support_vertical_stiffness:
+            # a support without vertical stiffness does not carry the beam: K_b would be singular
+            raise ValueError(f"bridge.support_vertical_stiffness must be positive at each support "
+                             f"(0 leaves the beam unsupported there: its stiffness matrix is "
+                             f"singular); give k_v [N/m], or inf (the default) for a rigid support, "
+                             f"got {shown(self.support_vertical_stiffness)}")
 
     @property
     def is_simply_supported(self) -> bool:
@@ -91,7 +98,7 @@ def _support_pair(name: str, value) -> tuple[float, float]:
     arr = np.atleast_1d(np.asarray(value, dtype=float)) if not isinstance(value, str) else None
     if arr is None or arr.ndim != 1 or arr.size not in (1, 2) or np.any(np.isnan(arr)) \
             or np.any(arr < 0) or np.any(arr == -np.inf):
-        raise ValueError(f"{name} must be a non-negative number or [left, right], got {value!r}")
+        raise ValueError(f"{name} must be a non-negative number or [left, right], got {shown(value)}")
     if arr.size == 1:
         arr = np.repeat(arr, 2)
     return (float(arr[0]), float(arr[1]))
@@ -154,6 +161,9 @@ class Beam:
     """
 
     def __init__(self, params: BridgeParameters):
+        from bwim.sizes import check_beam
+
+        check_beam(params)          # refuse a model that cannot fit before assembling anything
         self.params = params
         self.span = float(params.span)
         self.elements = int(params.elements)

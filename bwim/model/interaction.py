@@ -50,6 +50,7 @@ from bwim.cache import StructureCache
 from bwim.model.bridge import Beam, beam_for, element_shapes
 from bwim.problem import Problem
 from bwim.model.road import RoadProfile, iso8608_road, read_road_csv, smooth_road
+from bwim.sizes import check_simulation
 
 NEWMARK_GAMMA = 0.5
 NEWMARK_BETA = 0.25
@@ -176,11 +177,12 @@ def vehicle_frequencies(vehicle) -> np.ndarray:
     return np.sqrt(np.sort(np.abs(lam))) / (2 * np.pi)
 
 
-def crossing_grid(problem: Problem, beam: Beam) -> CrossingGrid:
-    """Choose and check the Newmark step, and the number of steps of the crossing.
+def time_grid(problem: Problem) -> CrossingGrid:
+    """The Newmark step and the number of steps of the crossing, from the problem alone.
 
     The crossing starts with the front axle at x = 0 (t = ``entry_time``) and runs until the
-    rear axle has left the span, rounded up to a whole sample, plus ``simulation.tail``.
+    rear axle has left the span, rounded up to a whole sample, plus ``simulation.tail``.  The
+    step is not checked against the modes here (:func:`crossing_grid` does, with the beam).
     """
     fs = problem.measurement.sampling_rate
     sample = 1.0 / fs
@@ -195,6 +197,18 @@ def crossing_grid(problem: Problem, beam: Beam) -> CrossingGrid:
             raise ValueError(f"simulation.time_step = {h} s must divide the sampling interval "
                              f"1/sampling_rate = {sample} s into a whole number of steps")
         h = sample / substeps
+    t_start, t_end = problem.time_on_bridge
+    n_cross = math.ceil((t_end - t_start) / h - 1e-9)
+    n_cross = math.ceil(n_cross / substeps) * substeps
+    n_tail = round(problem.simulation.tail * fs) * substeps
+    return CrossingGrid(h, n_cross + n_tail, substeps, t_start)
+
+
+def crossing_grid(problem: Problem, beam: Beam) -> CrossingGrid:
+    """Choose and check the Newmark step, and the number of steps of the crossing
+    (:func:`time_grid`): the step must resolve the bridge's and the vehicles' modes."""
+    grid = time_grid(problem)
+    h = grid.time_step
     freqs = list(beam.natural_frequencies[: problem.simulation.modes_resolved])
     names = [f"bridge mode {i + 1}" for i in range(len(freqs))]
     for k, passage in enumerate(problem.passages):
@@ -210,11 +224,7 @@ def crossing_grid(problem: Problem, beam: Beam) -> CrossingGrid:
             f"({freqs[worst]:.1f} Hz): it needs h <= {1.0 / (STEPS_PER_PERIOD * freqs[worst]):.4g} s "
             f"({STEPS_PER_PERIOD} steps a period); raise measurement.sampling_rate or set "
             f"simulation.time_step")
-    t_start, t_end = problem.time_on_bridge
-    n_cross = math.ceil((t_end - t_start) / h - 1e-9)
-    n_cross = math.ceil(n_cross / substeps) * substeps
-    n_tail = round(problem.simulation.tail * fs) * substeps
-    return CrossingGrid(h, n_cross + n_tail, substeps, t_start)
+    return grid
 
 
 def road_profile(problem: Problem, x_min: float, x_max: float) -> RoadProfile:
@@ -588,12 +598,17 @@ def axle_speeds(problem: Problem) -> np.ndarray:
     return np.concatenate([np.full(len(p.axle_offsets), p.speed) for p in problem.passages])
 
 
-def crossing_inputs(problem: Problem, grid: CrossingGrid) -> CrossingInputs:
-    xs = axle_positions(problem, grid)
-    v = axle_speeds(problem)
+def check_simulable(problem: Problem) -> None:
+    """A ValueError unless something with loads crosses (a vehicle model or prescribed forces)."""
     if problem.crosses == "geometry":
         raise ValueError("simulate: the problem gives the axle geometry only ([vehicle] "
                          "axle_spacings): no vehicle model or prescribed forces to simulate")
+
+
+def crossing_inputs(problem: Problem, grid: CrossingGrid) -> CrossingInputs:
+    check_simulable(problem)
+    xs = axle_positions(problem, grid)
+    v = axle_speeds(problem)
     if problem.crosses == "forces":
         from bwim.model.vehicle import moving_force_values
 
@@ -617,6 +632,9 @@ def simulate_crossing(problem: Problem, progress=None) -> dict:
     0 <= x_i <= L), ``R``, ``Rdot`` (FE nodal), ``Y`` (vehicle DOFs), ``moments`` (n_t, k), plus
     ``grid``, ``build_time`` (0 when the graph came from the cache) and ``run_time``.
     """
+    check_simulable(problem)
+    steps = time_grid(problem)
+    check_simulation(problem, steps.time_step, steps.n_steps)   # before anything is built
     beam = beam_for(problem.bridge)
     grid = crossing_grid(problem, beam)
     inputs = crossing_inputs(problem, grid)

@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 import scipy.interpolate
 
-from bwim.validation import check_finite_array, check_positive, first_non_increasing
+from bwim.validation import check_finite_array, check_positive, first_non_increasing, shown
 
 REFERENCE_SPATIAL_FREQUENCY = 0.1
 """n_0 [cycle/m] of ISO 8608 (Eq. 3.41)."""
@@ -42,7 +42,7 @@ def _class_value(road_class: str) -> float:
     key = str(road_class).upper().removeprefix("ISO-")
     if key not in ISO8608_CLASSES:
         raise ValueError(
-            f"road.profile: unknown ISO 8608 class {road_class!r}; use one of "
+            f"road.profile: unknown ISO 8608 class {shown(road_class)}; use one of "
             f"{', '.join('ISO-' + k for k in ISO8608_CLASSES)}")
     return ISO8608_CLASSES[key]
 
@@ -129,11 +129,17 @@ def read_road_csv(path) -> RoadProfile:
     """A measured profile from a CSV file with a header and columns ``x, r`` [m] (r upward)."""
     path = Path(path)
     if not path.exists():
-        raise ValueError(f"road.profile: file {str(path)!r} does not exist")
-    with path.open(encoding="utf-8-sig") as fh:  # tolerate the byte-order mark spreadsheets write
-        header = [h.strip() for h in fh.readline().split(",")]
+        raise ValueError(f"road.profile: file {shown(str(path))} does not exist")
+    if path.is_dir():
+        raise ValueError(f"road.profile: {shown(str(path))} is a folder, not a CSV file")
+    try:
+        with path.open(encoding="utf-8-sig") as fh:  # tolerate the byte-order mark spreadsheets write
+            header = [h.strip() for h in fh.readline().split(",")]
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"road.profile: {shown(str(path))} is not UTF-8 text (byte "
+                         f"{exc.object[exc.start]:#04x} at offset {exc.start})") from None
     if header[:2] != ["x", "r"]:
-        raise ValueError(f"road.profile: {path} must have the header 'x, r', got {header}")
+        raise ValueError(f"road.profile: {path} must have the header 'x, r', got {shown(header)}")
     # every error below names road.profile and the file, whatever numpy or RoadProfile found
     try:
         with warnings.catch_warnings():

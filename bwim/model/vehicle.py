@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bwim.conventions import GRAVITY
-from bwim.validation import check_length, check_nonnegative, check_positive
+from bwim.validation import check_length, check_nonnegative, check_positive, shown
 
 
 def _pair(name, value):
@@ -162,7 +162,7 @@ class MovingForce:
         check_positive("forces.static", self.static)
         for k, hmn in enumerate(self.harmonics):
             if len(hmn) != 3:
-                raise ValueError(f"forces.harmonics[{k}] must be (amplitude, frequency, phase), got {hmn!r}")
+                raise ValueError(f"forces.harmonics[{k}] must be (amplitude, frequency, phase), got {shown(hmn)}")
             check_length(f"forces.harmonics[{k}]", hmn, 3)
 
     def __call__(self, t) -> np.ndarray:

@@ -48,6 +48,7 @@ from bwim.estimators.mhe.arrival import ArrivalCost
 from bwim.estimators.mhe.solvers import DEFAULT_SOLVER, check_formulation, check_solver, tuned_solver_options
 from bwim.estimators.mhe.window import WindowQP, WindowStructure, window_qp
 from bwim.estimators.options import freeze_options
+from bwim.progress import report
 from bwim.model.statespace import Stages
 from bwim.threads import single_threaded_blas
 
@@ -331,6 +332,7 @@ class MovingHorizonEstimator:
                     raise SolveError(f"MHE window {w} (samples {s}..{s + W - 1}, solver "
                                      f"{self.solver}, {self.formulation})", sol.status)
                 warm = (s, sol)
+                report(w + 1, starts.size, "MHE windows")
                 # the first state and the finalised samples' states, loads and moments
                 X = xhat + L @ sol.e
                 if self.static:
