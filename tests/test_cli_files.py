@@ -18,8 +18,8 @@ import pytest
 
 import bwim
 from bwim import api, cli, sizes
-from bwim.cli.outputs import OutputFolder
-from bwim.cli.progress import HEARTBEAT_S, Progress
+from bwim.outputs import OutputFolder
+from bwim.progress import HEARTBEAT_S, Progress
 from bwim.estimate import SolveError
 from bwim.io import read_csv_columns, replacing, write_csv
 from bwim.validation import SHOWN_LENGTH, shorten, shown

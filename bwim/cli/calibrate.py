@@ -4,7 +4,7 @@ Writes into the folder ``DIR``: ``IL.csv`` (``x, IL_1..IL_k``, readable by ``bwi
 --influence-lines``), with ``--plot`` ``IL.png`` (calibrated against model lines), and last
 ``IL.json`` (the quality report: lambda, per-run residuals, the calibration trucks re-weighed by
 Method I, and the difference from the model's line).  A rerun removes the previous run's files
-first; each file is written atomically (:mod:`bwim.cli.outputs`).  The algorithm is
+first; each file is written atomically (:mod:`bwim.outputs`).  The algorithm is
 :mod:`bwim.calibration`, the runs file :mod:`bwim.calibration_runs`.
 """
 from __future__ import annotations
@@ -37,7 +37,7 @@ def run(args) -> int:
     """Run ``bwim calibrate`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
     from bwim.calibration import line_error_percent, model_lines
     from bwim.calibration_runs import calibrate_runs_file
-    from bwim.cli.outputs import OutputFolder
+    from bwim.outputs import OutputFolder
     from bwim.io import write_text
     from bwim.problem import load_problem
     from bwim.validation import shorten

@@ -2,7 +2,7 @@
 
 Prints the optimisation problem an estimator builds (:mod:`bwim.explanation`); with ``--plot`` also
 writes its sparsity patterns as ``sparsity_<method>.png`` (:func:`bwim.plots.plot_sparsity`), atomically,
-the previous run's PNG of the method removed first (:mod:`bwim.cli.outputs`).
+the previous run's PNG of the method removed first (:mod:`bwim.outputs`).
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def add_parser(sub) -> None:
 def run(args) -> int:
     """Run ``bwim explain`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
     from bwim.cli.identify import estimator_options
-    from bwim.cli.outputs import OutputFolder
+    from bwim.outputs import OutputFolder
     from bwim.estimators.settings import settings_for
     from bwim.explanation import explain, format_text, record_for
     from bwim.problem import load_problem

@@ -12,8 +12,8 @@ Outputs in ``--out DIR``:
 * with ``--plot``: ``fit.png``, ``loads.png``, ``gcv.png`` or ``lcurve.png``.
 
 A rerun removes the previous run's outputs first; each file is written atomically and
-``summary.json`` last (:mod:`bwim.cli.outputs`).  Long solves (GCV over the lambda grid, the
-MHE's windows) report their progress on stderr (:mod:`bwim.cli.progress`).
+``summary.json`` last (:mod:`bwim.outputs`).  Long solves (GCV over the lambda grid, the
+MHE's windows) report their progress on stderr (:class:`bwim.progress.Progress`).
 
 The same path as the Python API: :func:`bwim.io.read_measurements` then
 :func:`bwim.api.identify`.  Only the options given on the command line are passed on, so each
@@ -116,8 +116,8 @@ def run(args) -> int:
     """Run ``bwim identify`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
     from bwim import api
     from bwim.axle_groups import SEPARABLE_CORRELATION
-    from bwim.cli.outputs import OutputFolder
-    from bwim.cli.progress import Progress
+    from bwim.outputs import OutputFolder
+    from bwim.progress import Progress
     from bwim.progress import reporting
     from bwim.io import write_csv, write_text
     from bwim.io import read_measurements, read_truth

@@ -2,7 +2,7 @@
 
 Writes ``truth.csv`` (``t``, axle positions ``x_i``, axle forces ``P_i`` [N], moments ``M_j``
 [N m]), ``measurements.csv`` (``t``, the measured ``M_j``), with ``--plot`` the figures of
-:func:`bwim.plots.plot_record`, and last ``summary.json`` (:mod:`bwim.cli.outputs`: a rerun
+:func:`bwim.plots.plot_record`, and last ``summary.json`` (:mod:`bwim.outputs`: a rerun
 removes the previous run's files first, each file is written atomically).
 """
 from __future__ import annotations
@@ -13,8 +13,8 @@ import time
 
 import numpy as np
 
-from bwim.cli.outputs import OutputFolder
-from bwim.cli.progress import Progress
+from bwim.outputs import OutputFolder
+from bwim.progress import Progress
 
 OUTPUTS = ("truth.csv", "measurements.csv", "axle_forces.png", "moments.png", "summary.json")
 """The files ``bwim simulate`` writes into ``--out`` (the PNGs with ``--plot``)."""

@@ -1,4 +1,4 @@
-"""The output folder of a command (``--out DIR``) and how the command writes into it.
+"""The output folder of a command (``--out DIR``) and how the command line writes into it.
 
 * ``--out`` is a folder for every command: an existing file there is refused before any work.
 * A rerun into an existing folder **removes** the previous run's outputs of the same command when
@@ -9,7 +9,9 @@
 * Every file is written atomically (:func:`bwim.io.replacing`: a temporary name in the same
   folder, then ``os.replace``), and the files that mark a finished run (``summary.json``, the
   calibration's ``IL.json``) are written last, once every other file is on disk.  If writing
-  fails half-way, the files of this run written so far are removed again.
+  fails half-way, the outputs of this run written so far are removed again.
+
+Used by the commands of :mod:`bwim.cli` (simulate, identify, calibrate, explain).
 """
 from __future__ import annotations
 
