@@ -225,6 +225,12 @@ def test_the_limits_come_from_the_environment(run, tmp_path, capsys, monkeypatch
     one_line_error(capsys, code, "BWIM_MAX_SECONDS", "'soon'")
 
 
+def test_a_record_too_large_to_read_is_refused_before_it_is_opened(run, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("BWIM_MAX_MEMORY_GB", "0.1")         # below what any run needs
+    code = identify(run, out=tmp_path / "o")
+    one_line_error(capsys, code, "reading measurements file", "measurements.csv", "memory limit of 100 MB")
+
+
 def test_no_bundled_problem_is_near_the_limits():
     from bwim.model.interaction import time_grid
 
