@@ -6,22 +6,24 @@ costs ``n_dof^3``), the crossing keeps the state of every Newmark step, and Meth
 carry ``n_states x n_states`` matrices through every sample, once per lambda of the grid.  A
 problem whose sizes cannot fit (``bridge.elements = 1000000``: 29 TiB of dense matrices;
 ``measurement.sampling_rate = 1e9``: 1.7e9 Newmark steps, 16 GB taken within a minute before the
-first step) is refused up front with the estimate and the key that drives it, a
-:class:`SizeError` (a ValueError, so ``bwim`` prints it in one line with exit code 2), instead of
-ending in a MemoryError or running for hours without a word.
+first step; ``bridge.elements = 3000``: about 8 GB and 5 minutes) is refused up front with the
+estimate and the key that drives it, a :class:`SizeError` (a ValueError, so ``bwim`` prints it in
+one line with exit code 2), instead of ending in a MemoryError or running for minutes to hours
+without a word.
 
 Limits (the defaults; an environment variable overrides each):
 
 * :data:`MAX_MEMORY_BYTES` = 4 GB (``BWIM_MAX_MEMORY_GB``): the machine these were measured on
-  has 23 GB shared by several processes; the bundled problems peak below 0.3 GB.
-* :data:`MAX_SECONDS` = 300 s (``BWIM_MAX_SECONDS``): the longest bundled run (DP+USC or the MHE
-  with GCV on the reference problem at 1 kHz, 16-21 s measured) is estimated at 40-55 s, the
-  estimates err on the high side by about 2.5x at small sizes, so a refused run would have taken
-  minutes.
+  has 23 GB shared by several processes; the reference problem peaks at 0.13 GB (simulate at
+  200 Hz) to 0.23 GB (the MHE on 120 elements), Method I with 1600 elements at 1.9 GB.
+* :data:`MAX_SECONDS` = 300 s (``BWIM_MAX_SECONDS``): the longest bundled runs (DP+USC and the
+  MHE with GCV on the reference problem at 1 kHz, 16 s and 21 s measured) are estimated at 38 s
+  and 52 s: the estimates err on the high side, by about 2.5x at small sizes, so a refused run
+  would have taken minutes.
 
 Cost model, measured on this machine (2 shared cores, one BLAS thread, Python 3.11, CasADi 3.8;
-``sizes`` in the comments of each constant) and deliberately simple: every cost is a power of the
-size that dominates it, with the constant of the largest size measured.
+the measurements are in each constant's docstring) and deliberately simple: every cost is a
+power of the size that dominates it, with the constant of the largest size measured.
 """
 from __future__ import annotations
 

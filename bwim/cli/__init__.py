@@ -19,7 +19,7 @@ from bwim.cli import calibrate, explain, identify, simulate, study
 COMMANDS = (simulate, identify, calibrate, study, explain)
 """The command modules, in the order ``bwim --help`` lists them."""
 
-ERROR_LENGTH = 2000
+ERROR_LENGTH = 1000
 """At most this many characters of an error message are printed (the middle is cut)."""
 
 
