@@ -5,10 +5,14 @@
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 from bwim.estimate import Estimate
 from bwim.estimators.settings import METHODS, resolve
 from bwim.problem import Problem
 from bwim.record import Record
+from bwim.record_checks import check_record
+from bwim.trust import result_warnings
 
 
 def simulate(problem: Problem, progress=None) -> Record:
@@ -36,16 +40,26 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
         ``influence_lines``, ``regularization``, ``window``, ...); one that is not a setting of the
         method is a :class:`~bwim.estimators.settings.SettingKeyError` (a ValueError) naming it and
         the ones that are, before anything is built.
+
+    The record is checked first (:func:`bwim.record_checks.check_record`: the problem's sensor
+    count, finite moments within range, the whole crossing covered, a uniform sample interval for
+    Method II; a ValueError naming the field otherwise), as ``bwim identify`` checks it.  The
+    estimate's ``warnings`` are the result flags of :func:`bwim.trust.result_warnings`: a weight at
+    a bound, <= 0 or implausible, a fit far off, no signal, lambda at an end of its grid, a record
+    too sparse; empty when nothing is wrong.
     """
     settings = resolve(method, problem, settings, options)
+    check_record(problem, record, method)          # what `bwim identify` checks, before any solve
     if method == "static":
         from bwim.estimators.static import identify_static
 
-        return identify_static(problem, record, settings)
-    if method in ("dp", "dp-usc"):
+        estimate = identify_static(problem, record, settings)
+    elif method in ("dp", "dp-usc"):
         from bwim.estimators.dp import identify_dp
 
-        return identify_dp(problem, record, usc=(method == "dp-usc"), settings=settings)
-    from bwim.estimators.mhe import identify_mhe
+        estimate = identify_dp(problem, record, usc=(method == "dp-usc"), settings=settings)
+    else:
+        from bwim.estimators.mhe import identify_mhe
 
-    return identify_mhe(problem, record, settings)
+        estimate = identify_mhe(problem, record, settings)
+    return replace(estimate, warnings=result_warnings(problem, record, estimate))

@@ -218,11 +218,17 @@ class CalibrationRun:
 
 
 def check_run_fits(run: CalibrationRun, span: float, n_sensors: int) -> None:
-    """The run's sensors are the problem's and its record covers the whole crossing."""
+    """The run's sensors are the problem's, every sensor measured a signal (a column zero
+    throughout would calibrate an all-zero line) and its record covers the whole crossing."""
     k = run.measured.shape[1]
     if k != n_sensors:
         raise ValueError(f"{run.name}: {k} measured column(s) but the problem has {n_sensors} "
                          f"sensor(s)")
+    dead = np.flatnonzero(~np.any(np.asarray(run.measured) != 0, axis=0))
+    if dead.size:
+        cols = ", ".join(f"M_{j + 1}" for j in dead)
+        raise ValueError(f"{run.name}: {cols} zero throughout: no signal to calibrate from (a "
+                         f"{run.gross_weight / 1e3:.1f} kN truck crossed; a dead gauge or an empty file?)")
     t_on, t_off = run.crossing_times(span)
     if not covers_interval(run.t, t_on, t_off):
         raise ValueError(

@@ -4,7 +4,8 @@ An :class:`Estimate` holds the weights (and loads) and what produced them in typ
 the :class:`SolverReport` (every method), the :class:`LambdaSelection` (Method II), the
 :class:`USCReport` (DP+USC) and the :class:`HorizonReport` (MHE); what is left method-specific is a
 small ``details`` dict of plain values.  No solver, cache or other live object is part of a result.
-:meth:`Estimate.to_dict` is what ``bwim identify`` writes as ``summary.json``.
+:meth:`Estimate.to_dict` is what ``bwim identify`` writes as ``summary.json``; its ``warnings`` are
+the result flags of :mod:`bwim.trust`.
 """
 from __future__ import annotations
 
@@ -190,7 +191,7 @@ class HorizonReport:
 
 
 SUMMARY_KEYS = ("method", "solver", "solver_status", "solver_success", "iterations", "time_s",
-                "axle_weights_N", "gross_weight_N")
+                "axle_weights_N", "gross_weight_N", "warnings")
 """The keys :meth:`Estimate.to_dict` begins with."""
 
 
@@ -218,6 +219,8 @@ class Estimate:
     horizon : :class:`HorizonReport` (MHE), else None.
     details : the method-specific rest, plain values (Method I: the objective, the active bounds,
         the weights' error correlation, ...; Method II: the model's size, rho, ...).
+    warnings : what the record says against the result (:class:`bwim.trust.ResultWarning`: a code
+        and a message each), set by :func:`bwim.identify`; empty when nothing is wrong.
     """
 
     method: str
@@ -232,6 +235,12 @@ class Estimate:
     usc: USCReport | None = None
     horizon: HorizonReport | None = None
     details: dict = field(default_factory=dict)
+    warnings: tuple = ()
+
+    @property
+    def flagged(self) -> bool:
+        """The result has warnings (:attr:`warnings`)."""
+        return bool(self.warnings)
 
     @property
     def solver(self) -> str:
@@ -267,7 +276,8 @@ class Estimate:
                "solver_success": bool(self.solver_report.success), "iterations": int(self.iterations),
                "time_s": float(self.time_s),
                "axle_weights_N": np.asarray(self.axle_weights, dtype=float).tolist(),
-               "gross_weight_N": self.gross_weight}
+               "gross_weight_N": self.gross_weight,
+               "warnings": [w.to_dict() for w in self.warnings]}
         for key, value in self.info.items():
             if key in out:
                 continue
@@ -280,7 +290,8 @@ class Estimate:
     def __repr__(self) -> str:
         weights = ", ".join(f"{w / 1e3:.2f}" for w in np.asarray(self.axle_weights, dtype=float))
         return (f"Estimate({self.method}: axle weights [{weights}] kN, gross {self.gross_weight / 1e3:.2f} kN, "
-                f"{self.solver} {self.solver_status})")
+                f"{self.solver} {self.solver_status}"
+                + (f"; flagged: {', '.join(w.code for w in self.warnings)}" if self.warnings else "") + ")")
 
 
 def jsonable(value):

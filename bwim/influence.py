@@ -89,7 +89,9 @@ class InfluenceLines:
         return out.reshape(xs.shape + (self.n_sensors,))
 
     def check_covers(self, span: float, n_sensors: int) -> None:
-        """Raise ValueError unless the table has ``n_sensors`` columns and covers ``[0, span]``."""
+        """Raise ValueError unless the table has ``n_sensors`` columns, covers ``[0, span]`` and
+        no more (a line is zero off the bridge: positions beyond it are in another unit, e.g. mm),
+        and no line is zero everywhere (it would explain no moment)."""
         if self.n_sensors != n_sensors:
             raise ValueError(f"influence lines ({self.source}) have {self.n_sensors} sensor "
                              f"column(s), the problem has {n_sensors} sensor(s)")
@@ -98,6 +100,16 @@ class InfluenceLines:
         if lo > tol or hi < span - tol:
             raise ValueError(f"influence lines ({self.source}) cover x = {lo:g}..{hi:g} m, "
                              f"not the whole span 0..{span:g} m")
+        if lo < -tol or hi > span + tol:
+            unit = (" (x in mm? it must be in m)" if hi > 100 * span else "")
+            raise ValueError(f"influence lines ({self.source}) have x = {lo:g}..{hi:g} m, beyond the "
+                             f"span 0..{span:g} m{unit}: positions run from the left support to the "
+                             f"right one")
+        zero = np.flatnonzero(~np.any(self.values != 0, axis=0))
+        if zero.size:
+            raise ValueError(f"influence lines ({self.source}): IL_{zero[0] + 1} is zero at every "
+                             f"position: a line must give the sensor's moment per unit load (a failed "
+                             f"calibration, or a dead gauge?)")
 
 
 def _table_positions(span: float, sensor_positions, extra=()) -> np.ndarray:

@@ -20,7 +20,8 @@ import re
 import numpy as np
 
 from bwim.record import Record
-from bwim.validation import covers_interval, first_non_increasing
+from bwim.record_checks import check_covers_crossing, check_record  # noqa: F401 (check_covers_crossing: its old home)
+from bwim.validation import first_non_increasing
 
 
 def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
@@ -115,22 +116,6 @@ def _check_sensor_count(k: int, problem, path, what: str) -> None:
                          f"sensor(s) at {list(problem.sensor_positions)} m")
 
 
-def check_covers_crossing(t, problem, label: str) -> None:
-    """Raise ValueError unless ``t`` [s] spans the whole crossing of ``problem``.
-
-    The crossing runs from the first front axle at x = 0 to the last rear axle leaving x = L
-    (:attr:`bwim.problem.Problem.time_on_bridge`); one sample interval of slack is allowed at
-    each end.
-    """
-    t = np.asarray(t, dtype=float)
-    t_on, t_off = problem.time_on_bridge
-    if not covers_interval(t, t_on, t_off):
-        raise ValueError(
-            f"{label}: the record covers t = {t[0]:g}..{t[-1]:g} s but the crossing lasts "
-            f"t = {t_on:g}..{t_off:g} s (front axle at x = 0 to the rear axle leaving the "
-            f"{problem.bridge.span:g} m span): the record is shorter than the crossing")
-
-
 def read_measurements(path, problem=None) -> Record:
     """Read a measurements file ``t, M_1..M_k`` into a :class:`~bwim.record.Record`.
 
@@ -140,8 +125,9 @@ def read_measurements(path, problem=None) -> Record:
         CSV file; time ``t`` [s] strictly increasing, moments ``M_j`` [N m] (sagging positive).
         Other columns are ignored.  Its sampling rate need not be the problem's.
     problem : bwim.problem.Problem, optional
-        When given, the number of moment columns must equal the problem's sensors and the record
-        must cover the crossing; the record then carries the problem's sensor positions
+        When given, the record is checked against it as :func:`bwim.identify` checks it
+        (:func:`bwim.record_checks.check_record`: the problem's sensor count, moments within
+        range, the whole crossing covered); the record then carries the problem's sensor positions
         (otherwise they are NaN: a file does not say where its gauges are).
 
     Raises
@@ -156,14 +142,13 @@ def read_measurements(path, problem=None) -> Record:
     t = _time_column(cols, path, what, "t, M_1..M_k")
     names = numbered_columns(cols, "M_", path, what)
     moments = np.column_stack([cols[n] for n in names])
+    sensors = (np.full(len(names), np.nan) if problem is None
+               else np.array(problem.sensor_positions, dtype=float))
+    record = Record(t=t, measured_moments=moments, sensor_positions=sensors, info={"source": str(path)})
     if problem is not None:
-        _check_sensor_count(len(names), problem, path, what)
-        check_covers_crossing(t, problem, f"{what} {path}")
-        sensors = np.array(problem.sensor_positions, dtype=float)
-    else:
-        sensors = np.full(len(names), np.nan)
-    return Record(t=t, measured_moments=moments, sensor_positions=sensors,
-                  info={"source": str(path)})
+        # the checks bwim.identify runs (bwim.record_checks), here naming the file
+        check_record(problem, record, label=f"{what} {path}")
+    return record
 
 
 def read_truth(path, problem=None) -> Record:

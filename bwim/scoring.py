@@ -64,14 +64,33 @@ def on_times(t_from, values, t_to):
     return np.column_stack([np.interp(t_to, t_from, values[:, j]) for j in range(values.shape[1])])
 
 
+def check_truth_covers(truth, t) -> None:
+    """Raise ValueError unless the truth record's times span ``t`` [s] (one sample interval of
+    slack at each end): scoring outside them would compare against flat-extrapolated values.
+    The error names the truth file (``truth.info["source"]``) and both ranges."""
+    from bwim.validation import covers_interval
+
+    t = np.asarray(t, dtype=float)
+    tt = np.asarray(truth.t, dtype=float)
+    if tt.size >= 2 and t.size and covers_interval(tt, float(t[0]), float(t[-1])):
+        return
+    source = (truth.info or {}).get("source")
+    label = f"truth file {source}" if source else "truth record"
+    span = f"t = {tt[0]:g}..{tt[-1]:g} s" if tt.size else "no samples"
+    raise ValueError(f"{label} covers {span} but the record to score covers t = {t[0]:g}..{t[-1]:g} s: "
+                     f"the truth must cover the whole record (is it the truth of this run?)")
+
+
 def estimate_load_errors(estimate, truth) -> np.ndarray | None:
     """Eq. 3.86 of an estimate's loads against a truth record's axle forces, per axle [%].
 
-    The true forces are interpolated at the estimate's times; samples where the estimate has no
-    load (axle off the span) are left out.  None when the method identifies no loads.
+    The true forces are interpolated at the estimate's times, which the truth must cover
+    (:func:`check_truth_covers`); samples where the estimate has no load (axle off the span) are
+    left out.  None when the method identifies no loads.
     """
     if estimate.loads is None or estimate.t is None:
         return None
+    check_truth_covers(truth, estimate.t)
     true_p = on_times(truth.t, truth.axle_forces, np.asarray(estimate.t))
     loads = np.asarray(estimate.loads, dtype=float)
     true_p = np.where(np.isfinite(loads), true_p, np.nan)

@@ -166,7 +166,7 @@ def test_every_field_is_reachable_from_the_api(method, cls, name, monkeypatch):
     given, held = sample(cls, name)
     assert getattr(S.settings_for(method, REF, **{name: given}), name) == as_held(held)
     seen = capture_estimators(monkeypatch)
-    bwim.identify(REF, None, method=method, **{name: given})
+    bwim.identify(REF, crossing_record(), method=method, **{name: given})
     assert type(seen["settings"]) is cls and getattr(seen["settings"], name) == as_held(held)
     # the options override the problem file
     other = problem_with({"modes": 3, "regularization": 0.5, "weight_cap": 9e5, "mhe_solver": "ipopt"})
@@ -202,15 +202,24 @@ def test_a_relative_influence_lines_path_in_the_problem_file_is_taken_from_its_f
     assert S.settings_for("static", problem, influence_lines="x.csv").influence_lines == "x.csv"
 
 
+def crossing_record():
+    """A record that passes bwim.identify's checks of REF (it covers the crossing), all zero."""
+    t = np.arange(0.0, REF.time_on_bridge[1] + 0.05, 0.01)
+    return bwim.Record(t=t, measured_moments=np.zeros((t.size, len(REF.sensor_positions))),
+                       sensor_positions=np.array(REF.sensor_positions))
+
+
 def capture_estimators(monkeypatch):
     """Replace the three estimators by one that records the settings it was given."""
+    from bwim.estimate import Estimate, SolverReport
     from bwim.estimators import dp, mhe, static
 
     seen = {}
 
     def fake(problem, record, settings=None, usc=None):
         seen["settings"] = settings
-        return "estimate"
+        return Estimate(method="fake", axle_weights=np.zeros(problem.n_axles),
+                        solver_report=SolverReport("fake", "fake", True, 0, 0.0), time_s=0.0)
 
     def fake_dp(problem, record, usc=True, settings=None):
         return fake(problem, record, settings)

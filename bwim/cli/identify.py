@@ -10,8 +10,12 @@ Outputs in ``--out DIR``:
 * ``fit.csv``: ``t``, the measured ``M_j`` and the fitted ``Mfit_j`` [N m].
 * ``loads.csv``: ``t``, ``P_1..P_n`` [N], when the method identifies time-varying loads.
 
-The same path as the Python API: :func:`bwim.io.read_measurements` then
-:func:`bwim.api.identify`.  Only the options given on the command line are passed on, so each
+The same path as the Python API: :func:`bwim.io.read_measurements` (the file) then
+:func:`bwim.api.identify`, which checks the record against the problem
+(:func:`bwim.record_checks.check_record`) and flags the result (:mod:`bwim.trust`): the printed
+line says ``flagged: ...`` and each warning follows on its own line; ``summary.json`` has the
+``warnings`` list (empty when nothing is wrong).  Exit codes: 0 success, 2 an error, 3 with
+``--strict`` when the result is flagged (the outputs are written all the same).  Only the options given on the command line are passed on, so each
 method's own defaults (and the problem's ``[identification]`` table) apply otherwise; they are
 resolved (:func:`bwim.estimators.settings.settings_for`) before the measurements are read, so an
 option that does not apply to the method is refused first.
@@ -60,6 +64,10 @@ def summary_dict(estimate, extra: dict | None = None) -> dict:
     return out
 
 
+STRICT_EXIT_CODE = 3
+"""``bwim identify --strict``'s exit code for a flagged result (2 is an error)."""
+
+
 def add_parser(sub) -> None:
     """The ``bwim identify`` subcommand and its arguments."""
     p = sub.add_parser("identify", help="identify axle weights / loads from measured moments")
@@ -75,25 +83,32 @@ def add_parser(sub) -> None:
                    help="regularisation: a number, gcv or lcurve (Method II)")
     p.add_argument("--modes", type=int, default=None, help="modes kept (Method II); 0 = all FE DOFs")
     p.add_argument("--window", type=int, default=None, help="samples per horizon (MHE)")
+    p.add_argument("--strict", action="store_true",
+                   help=f"exit with code {STRICT_EXIT_CODE} (after writing the outputs) when the result is "
+                        f"flagged (summary.json warnings: a weight at a bound, <= 0 or implausible, a fit "
+                        f"far off, no signal, lambda at a grid end, a record too sparse)")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    """Run ``bwim identify`` for parsed ``args`` (see :func:`add_parser`); returns 0."""
+    """Run ``bwim identify`` for parsed ``args`` (see :func:`add_parser`); returns 0, or
+    :data:`STRICT_EXIT_CODE` with ``--strict`` when the result is flagged."""
     from bwim import api
     from bwim.axle_groups import SEPARABLE_CORRELATION
     from bwim.io import write_csv
     from bwim.io import read_measurements, read_truth
     from bwim.scoring import estimate_load_errors, group_report, on_times, true_axle_weights
-    from bwim.scoring import weight_error_percent
+    from bwim.scoring import check_truth_covers, weight_error_percent
     from bwim.problem import load_problem
     from bwim.estimators.settings import settings_for
 
     problem = load_problem(args.problem)
     options = estimator_options(args)
     settings_for(args.method, problem, **options)     # refuse a bad option before reading any data
-    record = read_measurements(args.measurements, problem)
+    record = read_measurements(args.measurements)   # checked against the problem by api.identify
     truth = read_truth(args.truth, problem) if getattr(args, "truth", None) else None
+    if truth is not None:
+        check_truth_covers(truth, record.t)         # before the solve, not after it
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -139,9 +154,13 @@ def run(args) -> int:
         written += plot_estimate_extras(out, estimate, truth)
 
     weights = ", ".join(f"{w / 1e3:.2f}" for w in estimate.axle_weights)
+    flagged = (f"; flagged: {', '.join(dict.fromkeys(w.code for w in estimate.warnings))}"
+               if estimate.warnings else "")
     print(f"{estimate.method} ({estimate.solver}, {estimate.solver_status}, {estimate.iterations} "
           f"iterations, {estimate.time_s:.3f} s): axle weights [{weights}] kN, gross "
-          f"{estimate.gross_weight / 1e3:.2f} kN; wrote {', '.join(str(p) for p in written)}")
+          f"{estimate.gross_weight / 1e3:.2f} kN{flagged}; wrote {', '.join(str(p) for p in written)}")
+    for w in estimate.warnings:
+        print(f"warning: {w}")
     if truth is not None:
         errs = ", ".join(f"{e:+.2f}" for e in summary["weight_errors_percent"])
         print(f"weight errors (axles..., gross) [%]: {errs}")
@@ -150,4 +169,4 @@ def run(args) -> int:
             print(f"axles {g} form a group whose single axles are not separable from this record "
                   f"(estimate correlation beyond {SEPARABLE_CORRELATION}): trust the group weight, "
                   f"not the single axles")
-    return 0
+    return STRICT_EXIT_CODE if (estimate.warnings and getattr(args, "strict", False)) else 0

@@ -58,6 +58,13 @@ MHE_DEFAULT_FORMULATION = {"hpipm": "banded", "osqp": "condensed", "qpoases": "c
 """Formulation used when none is given: the fastest measured on the reference record
 (scripts/compare_solvers_mhe.py; :mod:`bwim.estimators.mhe`)."""
 
+MHE_MAX_LAMBDA = 1.0e15
+"""Largest lambda the MHE takes (given, or in ``lambda_grid``).  Beyond 1 / eps (4.5e15) the data
+term is below the round-off of the penalty, and the window QP solvers break down: measured on
+the reference problem, OSQP stops at "maximum iterations" from lambda = 1e8 (a SolveError) and
+CasADi's OSQP interface fails with an internal error at 1e100, 1e150 and 1e300.  DP's Riccati
+recursion takes any lambda (1e300 gives 0 kN loads, flagged by :mod:`bwim.trust`)."""
+
 MHE_DEFAULT_SOLVER = "osqp"
 """MHE solver when none is given: the fastest on the 120-state reference record
 (scripts/compare_solvers_mhe.py)."""
@@ -329,6 +336,14 @@ class MHESettings(MethodTwoSettings):
 
     def __post_init__(self):
         super().__post_init__()
+        lam = self.regularization
+        if not isinstance(lam, str) and lam > MHE_MAX_LAMBDA:
+            raise ValueError(f"identification.regularization (lambda) = {lam:g} is above {MHE_MAX_LAMBDA:g}, "
+                             f"the most the MHE takes: its window solvers fail there (a lambda above ~1e4 "
+                             f"already flattens the loads to 0)")
+        if max(self.lambda_grid) > MHE_MAX_LAMBDA:
+            raise ValueError(f"identification.lambda_grid goes up to {max(self.lambda_grid):g}, above "
+                             f"{MHE_MAX_LAMBDA:g}, the most the MHE takes")
         if self.window is not None:
             _set(self, "window", check_samples("window", self.window, 2))
         if self.step is not None:

@@ -286,6 +286,9 @@ def identify_static(problem, record, settings: StaticSettings | None = None, **o
     a = data.influence_matrix.reshape(nt * k, n)               # rows (t, j)
     a_max = float(np.max(np.abs(a)))
     z_max = float(np.max(np.abs(z)))
+    if not a_max > 0:
+        raise ValueError(f"influence lines ({data.influence_source}) are zero at every axle position of "
+                         f"the record (t = {data.t[0]:g}..{data.t[-1]:g} s): no weight can be identified")
     s = z_max / a_max if z_max > 0 else 1.0
     c = float(np.einsum("tj,jl,tl->", data.measured, data.weights, data.measured))
     c = c if c > 0 else 1.0

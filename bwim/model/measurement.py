@@ -46,9 +46,16 @@ def measure(problem: Problem, crossing: dict) -> Record:
     idx = np.arange(0, grid.n_steps + 1, grid.substeps)
     moments = crossing["moments"][idx]
     meas = problem.measurement
+    with np.errstate(over="ignore"):                # an overflow is refused just below
+        measured = add_noise(moments, meas.noise_level, meas.noise_seed)
+    if not np.all(np.isfinite(measured)):
+        # refused before anything is written: inf in measurements.csv would be read back as a record
+        raise ValueError(f"measurement.noise_level = {meas.noise_level!r} makes the measured moments "
+                         f"overflow (Ep std(Z) N(0,1) beyond 1.8e308 N m): Ep is a fraction of the "
+                         f"moments' standard deviation, e.g. 0.02 for 2 %")
     return Record(
         t=crossing["t"][idx],
-        measured_moments=add_noise(moments, meas.noise_level, meas.noise_seed),
+        measured_moments=measured,
         sensor_positions=np.asarray(problem.sensor_positions),
         moments=moments,
         axle_positions=crossing["axle_positions"][idx],

@@ -1,0 +1,342 @@
+"""Result flags: what the record says about an estimate that the solver's status does not.
+
+A solver reports ``Solve_Succeeded`` for the best fit it can find, whether or not the fit means
+anything: sign-flipped moments give 0 kN at the lower bound, moments in kN m give 0.1 kN axles, a
+record of another vehicle gives weights at a bound or negative, a noise-only record gives 0 kN.
+:func:`result_warnings` checks an :class:`~bwim.estimate.Estimate` against the problem and the
+record it came from and returns the warnings (:class:`ResultWarning`: a short code and a message
+with the numbers); :func:`bwim.identify` stores them in ``Estimate.warnings`` (summary.json's
+``warnings``; ``bwim identify`` prints ``flagged: ...`` and ``--strict`` exits 3).
+
+Every threshold is a named constant below with the measurement it rests on.  "Clean" means the
+bundled problems (``problems/*.toml``) and the reference problem at 200 Hz with 0-20 % noise;
+"faults" the sign-flipped record, moments in kN m, the signal delayed by 0.5 s, a noise-only and
+an all-zero record, the five-axle record on the two-axle problem, a 3 Hz record.  None of the
+clean cases is flagged.
+
+The noise of a record is estimated per sensor from the second difference of the moments, which
+removes a smooth signal: ``sigma_j = 1.4826 MAD(d2 Z_j) / sqrt(6)`` (white noise of variance
+sigma^2 gives a second difference of variance 6 sigma^2; the MAD is robust to the crossing's few
+kinks).  A record sampled so coarsely that the signal's own curvature dominates the second
+difference is flagged as sparse instead (the noise estimate is not used then).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# ====================================================================== thresholds
+MAX_RELATIVE_RESIDUAL = 0.4
+"""Largest relative residual ||Z - Z_fit|| / ||Z|| (over the record) of an unflagged estimate.
+Measured, Method I: clean cases 0.011-0.155, 0.231 on ISO-C with 5 % noise (the bridge's vibration
+the static model cannot fit), 0.114 at 20 % noise; faults 0.52 (five-axle record) to 1.0
+(sign-flipped, noise only)."""
+
+MAX_RELATIVE_RESIDUAL_METHOD_TWO = 0.2
+"""The same for Method II (DP, DP+USC, MHE), whose time-varying loads follow the record closely.
+Measured: clean cases 0.000-0.030, 0.053 at 10 % noise and 0.105 at 20 % noise; faults 0.26 (3 Hz
+record), 0.34-0.36 (five-axle record, signal delayed 0.5 s), 0.98 (noise only), 1.0
+(``lambda = 1e300``)."""
+
+MIN_SIGNAL_TO_NOISE = 10.0
+"""Smallest max|Z_j| / sigma_j of a sensor whose signal counts as distinguishable from noise.
+Measured: clean cases 56-351 (5 % to 1 % noise), 15-20 at 20 % noise; a noise-only record 3-4."""
+
+NOISE_FREE_SIGNAL_TO_NOISE = 1000.0
+"""max|Z_j| / sigma_j above which (every sensor) a record counts as noise free.  Measured:
+noise-free records 2700 (200 Hz) to 69000 (1 kHz); noisy ones at most 351 (1 %).  On a noise-free
+record GCV rightly wants the least regularisation, so its choice of the grid's smallest lambda is
+not flagged (``problems/reference.toml``, DP: lambda = 1e-6, the grid's first point)."""
+
+AXLE_WEIGHT_RANGE_N = (1.0e3, 250.0e3)
+"""Plausible axle weights [N].  Below 1 kN no road vehicle's axle (a car's is ~5 kN; moments in
+kN m give the reference truck's 110 kN axle as 0.1 kN); above 250 kN no legal or usual
+overloaded axle (the five-axle record on the two-axle problem gives 254-410 kN).  Bundled
+problems: 11.4 (a light axle of two trucks) to 110 kN."""
+
+GROSS_WEIGHT_RANGE_N = (5.0e3, 1500.0e3)
+"""Plausible gross weights of one vehicle [N] (a car ~10 kN; 1500 kN above any abnormal-load
+permit of the bundled studies).  Bundled problems: 40 kN (two moving forces) to 283 kN."""
+
+MIN_SAMPLES_ON_SPAN = 10
+"""Fewest samples an axle must be on the span for an estimate to count as determined by the
+record.  Measured: bundled records 200-1500 an axle; a 3 Hz record of the reference crossing has
+5 (7 samples in all), and gives DP+USC 299.7 and -99.4 kN ``converged``."""
+
+NYQUIST_FACTOR = 2.0
+"""Method II models the bridge's dynamics: a record sampled below NYQUIST_FACTOR times the lowest
+natural frequency the model keeps resolves none of its modes.  (The model's highest modes lie far
+above any record's Nyquist frequency, exactly discretised; the bundled problems keep modes up to
+570 Hz at 200 Hz.)  Reference bridge: f_1 = 5.7 Hz, so at least 11.4 Hz."""
+
+BOUND_TOLERANCE = 1e-6
+"""A weight within this fraction of the bound's magnitude (at least 1 N) sits at the bound."""
+
+CODES = ("weight_at_bound", "weight_not_finite", "weight_not_positive", "weight_implausible",
+         "fit_residual", "no_signal", "lambda_at_grid_end", "criterion_not_finite", "sparse_record")
+"""Every warning code, in the order :func:`result_warnings` checks them."""
+
+
+@dataclass(frozen=True)
+class ResultWarning:
+    """One reason not to trust an estimate: ``code`` (one of :data:`CODES`) and ``message``, a
+    sentence with the numbers and the likely cause."""
+
+    code: str
+    message: str
+
+    def to_dict(self) -> dict:
+        return {"code": self.code, "message": self.message}
+
+    def __str__(self) -> str:
+        return f"{self.code}: {self.message}"
+
+
+# ====================================================================== measures of the record
+def noise_sigma(moments) -> np.ndarray:
+    """Robust white-noise estimate of each sensor's moments [N m]: 1.4826 MAD(d2 Z_j) / sqrt(6)."""
+    z = np.asarray(moments, dtype=float)
+    if z.shape[0] < 3:
+        return np.full(z.shape[1], np.nan)
+    d2 = np.diff(z, n=2, axis=0)
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0)
+    return 1.4826 * mad / np.sqrt(6.0)
+
+
+def signal_to_noise(moments) -> np.ndarray:
+    """max|Z_j| / sigma_j per sensor (:func:`noise_sigma`): inf for a noise-free record, NaN for
+    an all-zero sensor."""
+    z = np.asarray(moments, dtype=float)
+    peak = np.max(np.abs(z), axis=0)
+    sigma = noise_sigma(z)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(peak > 0, np.where(sigma > 0, peak / sigma, np.inf), np.nan)
+
+
+def relative_residual(measured, fitted) -> float:
+    """||Z - Z_fit|| / ||Z|| over the record (NaN for an all-zero record)."""
+    z = np.asarray(measured, dtype=float)
+    r = z - np.asarray(fitted, dtype=float)
+    scale = float(np.max(np.abs(z))) if z.size else 0.0
+    if scale == 0:
+        return float("nan")
+    return float(np.linalg.norm(r / scale) / np.linalg.norm(z / scale))   # scaled: no overflow
+
+
+def samples_on_span(problem, t) -> np.ndarray:
+    """Samples of ``t`` at which each axle of the event is on the span."""
+    x = problem.axle_positions(np.asarray(t, dtype=float))
+    return ((x >= 0) & (x <= problem.bridge.span)).sum(axis=0)
+
+
+# ====================================================================== the checks
+def _kn(values) -> str:
+    return ", ".join(f"{v / 1e3:.2f}" for v in np.atleast_1d(values))
+
+
+def _axles(idx) -> str:
+    idx = [int(i) + 1 for i in idx]
+    return f"axle{'s' * (len(idx) > 1)} {', '.join(map(str, idx))}"
+
+
+def _bounds_of(estimate):
+    """The MHE's load bounds (lower, upper) [N] (+-inf where none), or None without bounds."""
+    if estimate.method == "static":
+        return None
+    bounds = (estimate.details or {}).get("load_bounds_N")
+    if not bounds or all(b is None for b in bounds):
+        return None
+    lo = -np.inf if bounds[0] is None else float(bounds[0])
+    hi = np.inf if bounds[1] is None else float(bounds[1])
+    return lo, hi
+
+
+def _at_bound(estimate, weights) -> ResultWarning | None:
+    if estimate.method == "static":
+        active = (estimate.details or {}).get("active_bounds") or []
+        hits = [(i, side) for i, side in enumerate(active) if side]
+        source = "identification.bounds / weight_cap"
+    else:
+        bounds = _bounds_of(estimate)
+        if bounds is None:
+            return None
+        hits = []
+        for i, w in enumerate(weights):
+            for side, b in zip(("lower", "upper"), bounds):
+                if np.isfinite(b) and abs(w - b) <= BOUND_TOLERANCE * max(abs(b), abs(w), 1.0) + 1.0:
+                    hits.append((i, side))
+        source = "identification.nonnegative / load_cap"
+    if not hits:
+        return None
+    parts = [f"{_axles([i])} {weights[i] / 1e3:.2f} kN at its {side} bound" for i, side in hits]
+    return ResultWarning("weight_at_bound", f"{'; '.join(parts)} ({source}): the bound, not the record, "
+                                            f"decided the weight")
+
+
+def _weight_checks(problem, record, estimate, weights, silent: bool) -> list[ResultWarning]:
+    from bwim.axle_groups import group_weights, vehicle_axles
+
+    out = []
+    no_signal = "the record holds no signal (no_signal)"
+    finite = np.isfinite(weights)
+    if not finite.all():
+        out.append(ResultWarning("weight_not_finite", f"{_axles(np.flatnonzero(~finite))}: weight "
+                                                      f"{weights[~finite].tolist()} is not a number"))
+    z = np.asarray(record.measured_moments, dtype=float)
+    hogging = bool(np.sum(z) < -0.5 * np.sum(np.abs(z)))     # most of the record below zero
+    vehicles = vehicle_axles(problem)
+    gross = group_weights(weights, vehicles)
+    low = np.flatnonzero(finite & (weights <= 0))
+    low_gross = [v for v, g in enumerate(gross) if np.isfinite(g) and g <= 0]
+    if low.size or low_gross:
+        what = []
+        if low.size:
+            what.append(f"{_axles(low)} {_kn(weights[low])} kN")
+        if low_gross:
+            what.append("gross " + ", ".join(f"{gross[v] / 1e3:.2f}" for v in low_gross) + " kN")
+        cause = (no_signal if silent else
+                 "the moments are mostly negative (hogging): are the gauges wired with the wrong sign? "
+                 "Sagging moments are positive (bwim.conventions)" if hogging else
+                 "the record does not fit this problem's vehicle, speed or entry time")
+        out.append(ResultWarning("weight_not_positive", f"{' and '.join(what)} <= 0: {cause}"))
+    lo, hi = AXLE_WEIGHT_RANGE_N
+    light = np.flatnonzero(finite & (weights > 0) & (weights < lo))
+    heavy = np.flatnonzero(finite & (weights > hi))
+    glo, ghi = GROSS_WEIGHT_RANGE_N
+    light_g = [v for v, g in enumerate(gross) if 0 < g < glo]
+    heavy_g = [v for v, g in enumerate(gross) if np.isfinite(g) and g > ghi]
+    what = []
+    if light.size:
+        what.append(f"{_axles(light)} {_kn(weights[light])} kN below {lo / 1e3:g} kN")
+    if heavy.size:
+        what.append(f"{_axles(heavy)} {_kn(weights[heavy])} kN above {hi / 1e3:g} kN")
+    for v in light_g:
+        what.append(f"vehicle {v + 1}'s gross {gross[v] / 1e3:.2f} kN below {glo / 1e3:g} kN")
+    for v in heavy_g:
+        what.append(f"vehicle {v + 1}'s gross {gross[v] / 1e3:.2f} kN above {ghi / 1e3:g} kN")
+    if what:
+        if silent:
+            cause = no_signal
+        elif light.size or light_g:
+            cause = "are the moments in kN m? The record must be in N m"
+        else:
+            cause = ("are the moments in N mm, or is this the record of another vehicle (more axles, "
+                     "another speed)?")
+        out.append(ResultWarning("weight_implausible", f"{'; '.join(what)}: {cause}"))
+    return out
+
+
+def _fit_check(record, estimate) -> ResultWarning | None:
+    from bwim.scoring import on_times
+
+    if estimate.fitted_moments is None:
+        return None
+    t = record.t if estimate.t is None else np.asarray(estimate.t, dtype=float)
+    z = on_times(np.asarray(record.t, dtype=float), np.asarray(record.measured_moments, dtype=float), t)
+    if not np.any(z):
+        return None                                    # no signal: flagged as such
+    rel = relative_residual(z, estimate.fitted_moments)
+    limit = MAX_RELATIVE_RESIDUAL if estimate.method == "static" else MAX_RELATIVE_RESIDUAL_METHOD_TWO
+    if np.isfinite(rel) and rel <= limit:
+        return None
+    return ResultWarning("fit_residual", f"relative residual ||Z - Z_fit|| / ||Z|| = {rel:.3f} above "
+                                         f"{limit:g}: the model does not explain the record (another "
+                                         f"vehicle, speed or entry time, or wrong influence lines?)")
+
+
+def _signal_check(record, sparse: bool) -> tuple[ResultWarning | None, bool]:
+    """The ``no_signal`` warning (or None) and whether no sensor has a signal at all."""
+    z = np.asarray(record.measured_moments, dtype=float)
+    peak = np.max(np.abs(z), axis=0)
+    if not np.any(peak > 0):
+        return ResultWarning("no_signal", "the record is zero throughout: no crossing was measured"), True
+    if sparse:
+        return None, False          # the noise estimate sees the signal's curvature: not used
+    snr = signal_to_noise(z)
+    weak = np.flatnonzero(~(snr >= MIN_SIGNAL_TO_NOISE))
+    if not weak.size:
+        return None, False
+    parts = [f"M_{j + 1} " + ("zero throughout" if peak[j] == 0 else f"peak / noise = {snr[j]:.1f}")
+             for j in weak]
+    silent = weak.size == z.shape[1]
+    cause = ("no crossing in the record, or the wrong record?" if silent else
+             "dead or disconnected gauge(s)?")
+    return ResultWarning("no_signal", f"{', '.join(parts)} (below {MIN_SIGNAL_TO_NOISE:g}): the signal is "
+                                      f"indistinguishable from noise; {cause}"), silent
+
+
+def _lambda_checks(record, estimate) -> list[ResultWarning]:
+    sel = estimate.lambda_selection
+    if sel is None or sel.rule == "given" or not sel.grid:
+        return []
+    out = []
+    values = {"gcv": sel.gcv} if sel.rule == "gcv" else {"residual norm": sel.residual_norms,
+                                                         "solution norm": sel.solution_norms}
+    for name, v in values.items():
+        v = np.asarray(v, dtype=float)
+        bad = ~np.isfinite(v)
+        if bad.any():
+            out.append(ResultWarning("criterion_not_finite",
+                                     f"{sel.rule}: the {name} is not finite at {int(bad.sum())} of "
+                                     f"{v.size} lambdas (e.g. lambda = {sel.grid[int(np.argmax(bad))]:g}): "
+                                     f"lambda = {sel.chosen:g} was not chosen by the criterion"))
+    grid = np.asarray(sel.grid, dtype=float)
+    end = "lower" if sel.chosen <= grid[0] else "upper" if sel.chosen >= grid[-1] else None
+    if end == "lower" and np.all(signal_to_noise(record.measured_moments) >= NOISE_FREE_SIGNAL_TO_NOISE):
+        end = None                  # noise free: the least regularisation is the right answer
+    if end is not None:
+        out.append(ResultWarning("lambda_at_grid_end",
+                                 f"{sel.rule} chose lambda = {sel.chosen:g}, the {end} end of its grid "
+                                 f"{grid[0]:g}..{grid[-1]:g}: the criterion's optimum may lie beyond "
+                                 f"(widen identification.lambda_grid, or check the record)"))
+    return out
+
+
+def _sparse_checks(problem, record, estimate) -> list[ResultWarning]:
+    t = np.asarray(record.t, dtype=float)
+    on = samples_on_span(problem, t)
+    out = []
+    few = np.flatnonzero(on < MIN_SAMPLES_ON_SPAN)
+    if few.size:
+        out.append(ResultWarning("sparse_record",
+                                 f"{_axles(few)} on the span for only {', '.join(map(str, on[few]))} "
+                                 f"sample(s) (fewer than {MIN_SAMPLES_ON_SPAN}; {t.size} samples in all): "
+                                 f"too few to determine the weights; sample faster"))
+    if estimate.method != "static" and t.size >= 2:
+        from bwim.model.bridge import beam_for
+
+        fs = 1.0 / float(np.median(np.diff(t)))
+        modes = int((estimate.details or {}).get("modes") or 0)
+        f1 = float(beam_for(problem.bridge).natural_frequencies[0])
+        if fs < NYQUIST_FACTOR * f1:
+            kept = f"the first {modes} modes" if modes else "all FE modes"
+            out.append(ResultWarning("sparse_record",
+                                     f"sampling rate {fs:g} Hz below {NYQUIST_FACTOR:g} x the bridge's "
+                                     f"first natural frequency {f1:.3g} Hz: Method II's model ({kept}) "
+                                     f"resolves none of its modes from this record"))
+    return out
+
+
+def result_warnings(problem, record, estimate) -> tuple[ResultWarning, ...]:
+    """The warnings the record raises against ``estimate`` (empty when nothing is wrong).
+
+    Checked, in the order of :data:`CODES`: a weight at a bound (Method I's active bounds, the
+    MHE's load bounds); a weight or a vehicle's gross not finite, <= 0 or outside
+    :data:`AXLE_WEIGHT_RANGE_N` / :data:`GROSS_WEIGHT_RANGE_N`; the relative residual above
+    :data:`MAX_RELATIVE_RESIDUAL` (Method II: :data:`MAX_RELATIVE_RESIDUAL_METHOD_TWO`); a sensor's
+    signal-to-noise ratio below :data:`MIN_SIGNAL_TO_NOISE` or an all-zero record; Method II's
+    lambda at an end of its grid or its criterion not finite; an axle on the span for fewer than
+    :data:`MIN_SAMPLES_ON_SPAN` samples, or (Method II) a sampling rate under
+    :data:`NYQUIST_FACTOR` times the bridge's first natural frequency.
+    """
+    weights = np.asarray(estimate.axle_weights, dtype=float)
+    sparse = _sparse_checks(problem, record, estimate)
+    signal, silent = _signal_check(record, sparse=bool(sparse))
+    out = [_at_bound(estimate, weights)]
+    out += _weight_checks(problem, record, estimate, weights, silent)
+    out.append(_fit_check(record, estimate))
+    out.append(signal)
+    out += _lambda_checks(record, estimate)
+    out += sparse
+    return tuple(w for w in out if w is not None)
