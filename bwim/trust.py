@@ -43,11 +43,13 @@ MIN_SIGNAL_TO_NOISE = 10.0
 """Smallest max|Z_j| / sigma_j of a sensor whose signal counts as distinguishable from noise.
 Measured: clean cases 56-351 (5 % to 1 % noise), 15-20 at 20 % noise; a noise-only record 3-4."""
 
-NOISE_FREE_SIGNAL_TO_NOISE = 1000.0
-"""max|Z_j| / sigma_j above which (every sensor) a record counts as noise free.  Measured:
-noise-free records 2700 (200 Hz) to 69000 (1 kHz); noisy ones at most 351 (1 %).  On a noise-free
-record GCV rightly wants the least regularisation, so its choice of the grid's smallest lambda is
-not flagged (``problems/reference.toml``, DP: lambda = 1e-6, the grid's first point)."""
+NOISE_FREE_SIGNAL_TO_NOISE = 500.0
+"""max|Z_j| / sigma_j above which (every sensor) a record counts as (nearly) noise free.  Measured:
+noise-free records 800-990 (100 Hz on an 8-element bridge, ``tests/test_estimate.py``: the noise
+estimate then sees the signal's own curvature) to 2700 (reference, 200 Hz) and 69000 (1 kHz);
+records with 1 % noise 274-351.  On a noise-free record GCV rightly wants the least
+regularisation, so its choice of the grid's smallest lambda is not flagged there
+(``problems/reference.toml``, DP: lambda = 1e-6, the grid's first point)."""
 
 AXLE_WEIGHT_RANGE_N = (1.0e3, 250.0e3)
 """Plausible axle weights [N].  Below 1 kN no road vehicle's axle (a car's is ~5 kN; moments in
@@ -57,7 +59,8 @@ problems: 11.4 (a light axle of two trucks) to 110 kN."""
 
 GROSS_WEIGHT_RANGE_N = (5.0e3, 1500.0e3)
 """Plausible gross weights of one vehicle [N] (a car ~10 kN; 1500 kN above any abnormal-load
-permit of the bundled studies).  Bundled problems: 40 kN (two moving forces) to 283 kN."""
+permit of the bundled studies).  Bundled problems: 36.6 kN (two moving forces, DP) to 345.7 kN
+(``static_5axle``)."""
 
 MIN_SAMPLES_ON_SPAN = 10
 """Fewest samples an axle must be on the span for an estimate to count as determined by the

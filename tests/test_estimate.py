@@ -46,7 +46,7 @@ CORE = {"method", "solver", "solver_status", "iterations", "time_s", "axle_weigh
 @lru_cache(maxsize=None)
 def estimates():
     """Each method on one small record (two axles, 8-element bridge, 100 Hz), lambda by GCV."""
-    h, n = 0.01, 120
+    h, n = 0.01, 155                  # the whole crossing (1.53 s), as bwim.identify requires
     prob = geometry_problem(SMALL, SENSORS, [3.0], 15.0, sampling_rate=1 / h)
     t = np.arange(n) * h
     st = record_stages(prob, Record(t=t, measured_moments=np.zeros((n, 3)), sensor_positions=np.array(SENSORS)),
@@ -97,7 +97,7 @@ def test_to_dict_is_json_with_todays_summary_keys(method):
     json.dumps(d, allow_nan=False)
     assert tuple(d)[:len(SUMMARY_KEYS)] == SUMMARY_KEYS
     assert set(d) >= CORE | TODAY[method]
-    assert set(d) - CORE - TODAY[method] == {"solver_success"}   # the one key added
+    assert set(d) - CORE - TODAY[method] == {"solver_success", "warnings"}   # the keys added
     assert d["solver_success"] is True and d["gross_weight_N"] == pytest.approx(est.gross_weight)
 
 

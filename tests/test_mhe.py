@@ -29,9 +29,10 @@ SOLVER_FORMS = [(s, f) for s in M.SUPPORTED_SOLVERS for f in M._SOLVER_FORMULATI
 
 
 @lru_cache(maxsize=None)
-def small_record(light_front=False, noise=0.03, n=120, h=0.01, seed=0):
-    """Two axles 3 m apart at 15 m/s on the 8-element 20 m bridge; moments from the discrete
-    model of the record itself (known loads) with noise."""
+def small_record(light_front=False, noise=0.03, n=155, h=0.01, seed=0):
+    """Two axles 3 m apart at 15 m/s on the 8-element 20 m bridge, the whole crossing (1.53 s, as
+    bwim.identify requires); moments from the discrete model of the record itself (known loads)
+    with noise."""
     prob = geometry_problem(SMALL, SENSORS, [3.0], 15.0, sampling_rate=1 / h)
     t = np.arange(n) * h
     model = model_for_problem(prob, h)
