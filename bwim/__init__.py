@@ -4,7 +4,9 @@ Data flow: a problem file -> :func:`load_problem` -> :class:`Problem` (bridge, v
 road, sensors; :mod:`bwim.problem`) -> :func:`simulate` (the coupled crossing,
 :mod:`bwim.model.interaction`, and its measurement) or :func:`read_measurements` -> a
 :class:`Record` -> :func:`identify` (Method I static, Method II DP, DP+USC or MHE;
-:mod:`bwim.estimators`) -> an :class:`Estimate` -> scoring and :func:`classify_cost323`.
+:mod:`bwim.estimators`; the record checked first, :mod:`bwim.record_checks`) -> an
+:class:`Estimate` (flagged where the record contradicts it: ``warnings``, :mod:`bwim.trust`) ->
+scoring and :func:`classify_cost323`.
 :func:`explain` shows the optimisation problem an estimator builds; :func:`calibrate` turns runs
 of known trucks into influence lines for Method I.
 

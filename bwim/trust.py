@@ -73,6 +73,11 @@ natural frequency the model keeps resolves none of its modes.  (The model's high
 above any record's Nyquist frequency, exactly discretised; the bundled problems keep modes up to
 570 Hz at 200 Hz.)  Reference bridge: f_1 = 5.7 Hz, so at least 11.4 Hz."""
 
+HOGGING_BALANCE = -0.5
+"""sum(Z) / sum|Z| over the record below which the moments count as mostly negative (hogging), the
+sign of gauges wired the wrong way round.  Measured: sagging records +0.994 to +0.999 (reference,
+the bundled measured and five-axle records), the sign-flipped reference -0.999, noise only -0.07."""
+
 BOUND_TOLERANCE = 1e-6
 """A weight within this fraction of the bound's magnitude (at least 1 N) sits at the bound."""
 
@@ -187,7 +192,7 @@ def _weight_checks(problem, record, estimate, weights, silent: bool) -> list[Res
         out.append(ResultWarning("weight_not_finite", f"{_axles(np.flatnonzero(~finite))}: weight "
                                                       f"{weights[~finite].tolist()} is not a number"))
     z = np.asarray(record.measured_moments, dtype=float)
-    hogging = bool(np.sum(z) < -0.5 * np.sum(np.abs(z)))     # most of the record below zero
+    hogging = bool(np.sum(z) < HOGGING_BALANCE * np.sum(np.abs(z)))
     vehicles = vehicle_axles(problem)
     gross = group_weights(weights, vehicles)
     low = np.flatnonzero(finite & (weights <= 0))
