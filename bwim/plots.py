@@ -1,8 +1,8 @@
-"""Every figure of bwim (matplotlib, optional: ``pip install bwim[plot]``).
+"""Every figure of bwim (matplotlib, a dependency of bwim).
 
 matplotlib is imported and set up (the non-interactive Agg backend: figures are written to
-files) in :func:`_pyplot` only; every figure function here calls it, so a missing matplotlib
-gives one clear error when a figure is asked for, and never on import.
+files) in :func:`_pyplot` only; every figure function here calls it, so an environment that lost
+matplotlib gives one clear error when a figure is asked for, and never on import.
 
 Figures: a simulated record (:func:`plot_record`), ``bwim identify --plot`` (:func:`plot_fit`,
 :func:`plot_estimate_extras`), ``bwim calibrate --plot`` (:func:`plot_calibration`),
@@ -22,7 +22,8 @@ def _pyplot():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise RuntimeError("plots need matplotlib: pip install 'bwim[plot]'") from exc
+        raise RuntimeError("plots need matplotlib, a dependency of bwim: pip install matplotlib "
+                           "(or reinstall bwim: pip install . from its folder)") from exc
     return plt
 
 

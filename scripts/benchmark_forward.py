@@ -228,9 +228,11 @@ def main(argv=None) -> int:
         cc = c_compiler()
     except RuntimeError:
         cc = None
-    print(f"problem {args.problem}: {setup.n_steps} steps of {setup.grid.time_step * 1e3:g} ms, "
+    problem = Path(args.problem).resolve()      # printed relative: the README carries this line
+    shown = problem.relative_to(ROOT) if problem.is_relative_to(ROOT) else Path(args.problem)
+    print(f"problem {shown}: {setup.n_steps} steps of {setup.grid.time_step * 1e3:g} ms, "
           f"{setup.beam.n_dof} bridge DOFs, {setup.problem.n_axles} axles; casadi {ca.__version__}, "
-          f"C compiler {cc}; BLAS threads {blas_threads()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
+          f"C compiler {Path(cc).name if cc else None}; BLAS threads {blas_threads()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
           flush=True)
     variants, skipped = make_variants(setup, args)
     for v in variants:                        # warm-up (first-call allocations) and results

@@ -105,8 +105,21 @@ def script_output(name: str, args: list[str]) -> str:
     return proc.stdout.rstrip()
 
 
+def cpu_model() -> str:
+    """The processor's name (Linux: /proc/cpuinfo's ``model name``), or "" when unknown."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and ":" in line:
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
 def build_block(study_file: Path, out: Path, quick: bool) -> str:
-    stamp = (f"Measured {datetime.date.today().isoformat()} on {os.cpu_count()} CPU(s), Python "
+    cpu = cpu_model()
+    stamp = (f"Measured {datetime.date.today().isoformat()} on {os.cpu_count()} CPU(s)"
+             f"{f' ({cpu})' if cpu else ''}, Python "
              f"{platform.python_version()}, by `python scripts/readme_tables.py"
              f"{' --quick' if quick else ''}`; regenerate with it, do not edit by hand.")
     parts = ["### Measured accuracy", "", stamp, "", accuracy_table(study_file, out), "", "### Measured speed", ""]

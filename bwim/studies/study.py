@@ -746,7 +746,8 @@ def _connect(scheduler):
     try:
         from distributed import Client
     except ImportError:
-        raise ValueError("--scheduler needs dask.distributed: pip install 'bwim[study]'") from None
+        raise ValueError("--scheduler needs dask.distributed: pip install distributed "
+                         "(or, from bwim's folder, pip install '.[study]')") from None
     try:
         return Client(scheduler, timeout="20s")
     except (OSError, TimeoutError, ValueError) as exc:
