@@ -67,5 +67,7 @@ def test_a_figure_without_matplotlib_says_how_to_install_it(monkeypatch):
     for name in [m for m in sys.modules if m == "matplotlib" or m.startswith("matplotlib.")]:
         monkeypatch.delitem(sys.modules, name)
     monkeypatch.setitem(sys.modules, "matplotlib", None)       # import matplotlib -> ImportError
-    with pytest.raises(RuntimeError, match=r"pip install 'bwim\[plot\]'"):
+    # the hint works from a clone too (``pip install 'bwim[plot]'`` did not: bwim is not on an index)
+    with pytest.raises(RuntimeError, match=r"pip install matplotlib") as err:
         plots._pyplot()
+    assert "bwim[" not in str(err.value)
