@@ -43,6 +43,7 @@ import faulthandler
 import io
 import json
 import math
+import os
 from pathlib import Path
 import re
 import resource
@@ -526,13 +527,20 @@ def check_record(base_case, mutations, byte_mutation) -> list[str]:
 
 
 # ====================================================================== the properties
-OTHERS_AT_WORK = pytest.mark.xfail(strict=False, reason=(
-    "failures that the work on result flags (unflagged zero, scaled, sign-flipped or shifted records, "
-    "weights at weight_cap, non-finite simulated moments) and on CLI errors (values echoed whole, "
-    "SolveError tracebacks, sizes not refused up front) fixes; remove this mark once both have landed"))
+@pytest.fixture(autouse=True, scope="module")
+def _time_limit_below_the_run_timeout():
+    """bwim refuses up front a run estimated over BWIM_MAX_SECONDS (default 300 s, bwim.sizes); a
+    fuzz run is given 30 s, so the limit is set below that: a slow case must be refused with its
+    estimate, not left running."""
+    old = os.environ.get("BWIM_MAX_SECONDS")
+    os.environ["BWIM_MAX_SECONDS"] = "10"
+    yield
+    if old is None:
+        os.environ.pop("BWIM_MAX_SECONDS")
+    else:
+        os.environ["BWIM_MAX_SECONDS"] = old
 
 
-@OTHERS_AT_WORK
 @settings(max_examples=120, **FUZZ_SETTINGS)
 @given(mutations=st.lists(MUTATION, min_size=1, max_size=3))
 def test_a_faulty_problem_file_ends_in_a_result_a_clear_error_or_a_flag(base_case, mutations):
@@ -540,7 +548,6 @@ def test_a_faulty_problem_file_ends_in_a_result_a_clear_error_or_a_flag(base_cas
     assert not findings, f"problem mutations {mutations!r}: {findings}"
 
 
-@OTHERS_AT_WORK
 @settings(max_examples=150, **FUZZ_SETTINGS)
 @given(mutations=st.lists(RECORD_MUTATION, min_size=1, max_size=2), byte_mutation=BYTE_MUTATION)
 def test_a_faulty_measurements_file_ends_in_a_result_a_clear_error_or_a_flag(base_case, mutations,
