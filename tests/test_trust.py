@@ -263,6 +263,15 @@ def test_a_weight_at_the_mhes_load_bound_is_flagged():
     assert "at its upper bound" in str(trust.result_warnings(problem(), record(), capped))
 
 
+def test_the_mhes_bounded_weights_on_a_sign_flipped_record_are_flagged_at_the_bound():
+    flipped = variant(-record().measured_moments)
+    est = identify(flipped, "mhe", nonnegative=True)
+    assert np.all(est.axle_weights >= 0)
+    assert "weight_at_bound" in codes(est) and "at its lower bound" in str(est.warnings)
+    capped = identify(record(), "mhe", load_cap=1.0)
+    assert "weight_at_bound" in codes(capped) and "at its upper bound" in str(capped.warnings)
+
+
 def test_a_weight_at_method_ones_cap_is_flagged():
     est = identify(record(), "static", weight_cap=5e4)        # below the true 110 and 94 kN
     assert "weight_at_bound" in codes(est)
