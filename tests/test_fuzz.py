@@ -30,7 +30,7 @@ rather than in swapping the machine).
 
 Derandomized (the same examples every run), no example database, no shrinking (a failing example
 is reported as drawn), a fixed number of examples: 120 problem files and 150 measurement files,
-~30 s on two shared cores once every run passes (most faults are refused at once; a valid
+~40 s on two shared cores once every run passes (most faults are refused at once; a valid
 problem costs ~1 s: simulate, then both methods).  ``--strict``'s exit code is taken as
 :data:`STRICT_EXIT`.
 """
@@ -65,6 +65,12 @@ ROOT = Path(__file__).resolve().parents[1]
 RUN_TIME_LIMIT_S = 30.0
 """Wall-clock limit of one in-process run.  The slowest run of the base case (DP+USC at a fixed
 lambda) takes 0.6 s on two shared cores; a size that would take longer must be refused up front."""
+
+SIZE_LIMITS = {"BWIM_MAX_SECONDS": "10", "BWIM_MAX_MEMORY_GB": "1.5"}
+"""The limits bwim's up-front size check (bwim.sizes) is given during a run: a problem it estimates
+at more is refused (exit 2), one it allows takes seconds (its estimates err high, ~2.5x), so
+:data:`RUN_TIME_LIMIT_S` and :data:`ADDRESS_SPACE_HEADROOM` catch an underestimate or a hang, not a
+large run the default limits (300 s, 4 GB) allow; a 200 kHz record takes 30-45 s to simulate."""
 
 ADDRESS_SPACE_HEADROOM = 3 * 2**30
 """Address space one run may add [bytes] (the base case adds well under 100 MB)."""
@@ -341,8 +347,8 @@ def _address_space() -> int:
 
 @contextlib.contextmanager
 def guarded():
-    """A time limit (SIGALRM; a watchdog ends the process if C code never returns) and an
-    address-space cap for the run inside."""
+    """A time limit (SIGALRM; a watchdog ends the process if C code never returns), an
+    address-space cap and bwim's size limits (:data:`SIZE_LIMITS`) for the run inside."""
     main_thread = threading.current_thread() is threading.main_thread()
     if main_thread:
         def on_alarm(signum, frame):
@@ -355,9 +361,16 @@ def guarded():
     capped = _address_space() > 0 and (soft == resource.RLIM_INFINITY or soft > cap)
     if capped:
         resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    saved = {k: os.environ.get(k) for k in SIZE_LIMITS}
+    os.environ.update(SIZE_LIMITS)
     try:
         yield
     finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         if capped:
             resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
         faulthandler.cancel_dump_traceback_later()
@@ -527,20 +540,6 @@ def check_record(base_case, mutations, byte_mutation) -> list[str]:
 
 
 # ====================================================================== the properties
-@pytest.fixture(autouse=True, scope="module")
-def _time_limit_below_the_run_timeout():
-    """bwim refuses up front a run estimated over BWIM_MAX_SECONDS (default 300 s, bwim.sizes); a
-    fuzz run is given 30 s, so the limit is set below that: a slow case must be refused with its
-    estimate, not left running."""
-    old = os.environ.get("BWIM_MAX_SECONDS")
-    os.environ["BWIM_MAX_SECONDS"] = "10"
-    yield
-    if old is None:
-        os.environ.pop("BWIM_MAX_SECONDS")
-    else:
-        os.environ["BWIM_MAX_SECONDS"] = old
-
-
 @settings(max_examples=120, **FUZZ_SETTINGS)
 @given(mutations=st.lists(MUTATION, min_size=1, max_size=3))
 def test_a_faulty_problem_file_ends_in_a_result_a_clear_error_or_a_flag(base_case, mutations):
