@@ -25,7 +25,7 @@ import numpy as np
 from bwim.record import Record
 from bwim.record_checks import check_covers_crossing, check_record  # noqa: F401 (check_covers_crossing: its old home)
 from bwim.sizes import check_csv_file
-from bwim.validation import first_non_increasing, shorten, shown
+from bwim.validation import check_input_file, first_non_increasing, shorten, shown
 
 
 def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
@@ -38,10 +38,7 @@ def read_csv_columns(path, what: str = "CSV file") -> dict[str, np.ndarray]:
     """
     path = Path(path)
     label = f"{what} {shorten(str(path))}"
-    if not path.exists():
-        raise FileNotFoundError(f"{label} does not exist")
-    if path.is_dir():
-        raise ValueError(f"{label} is a folder, not a file")
+    check_input_file(path, label)
     check_csv_file(path, what)
     try:
         # utf-8-sig: a leading byte-order mark (spreadsheets write one) is not part of the header

@@ -32,7 +32,7 @@ import numpy as np
 from bwim.model.bridge import BridgeParameters
 from bwim.model.vehicle import (Articulation, Axle, HalfCar, MovingForce, RigidBody,
                       RigidBodyVehicle)
-from bwim.validation import (check_finite, check_finite_array, check_nonnegative,
+from bwim.validation import (check_finite, check_input_file, check_finite_array, check_nonnegative,
                          check_positive, shorten, shown)
 
 
@@ -604,10 +604,7 @@ def read_toml(path, kind: str) -> tuple[dict, Path]:
     UTF-8 text (a leading byte-order mark is accepted) or not TOML."""
     path = Path(path)
     label = f"{kind} {shown(str(path))}"
-    if not path.exists():
-        raise FileNotFoundError(f"{label} does not exist")
-    if path.is_dir():
-        raise ValueError(f"{label} is a folder, not a file")
+    check_input_file(path, label)
     try:
         text = path.read_bytes().decode("utf-8-sig")
     except UnicodeDecodeError as exc:

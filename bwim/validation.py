@@ -107,3 +107,12 @@ def first_non_increasing(x) -> int | None:
     strictly (positions along the span, sample times): the callers word the error for their field."""
     bad = np.flatnonzero(np.diff(np.asarray(x, dtype=float)) <= 0)
     return int(bad[0]) if bad.size else None
+
+
+def check_input_file(path, label: str) -> None:
+    """An input file must exist and be a file: FileNotFoundError or ValueError naming ``label``
+    (the file's kind and its shortened path), so CSV and TOML readers refuse alike."""
+    if not path.exists():
+        raise FileNotFoundError(f"{label} does not exist")
+    if path.is_dir():
+        raise ValueError(f"{label} is a folder, not a file")
