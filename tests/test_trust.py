@@ -404,10 +404,10 @@ def test_calibrate_refuses_a_zero_signal_run_naming_the_run_file(tmp_path, capsy
     lines = run.read_text().splitlines()
     header, rows = lines[0], lines[1:]
     run.write_text("\n".join([header] + [r.split(",")[0] + ",0,0,0" for r in rows]) + "\n")
-    out = tmp_path / "IL.csv"
+    out = tmp_path / "cal"                                          # the output folder
     code = cli.main(["calibrate", str(tmp_path / "calibration" / "partly_fixed.toml"), "--runs",
                      str(tmp_path / "calibration" / "runs.toml"), "--out", str(out)])
     assert code == 2
     err = capsys.readouterr().err
     assert "run_2axle_10ms.csv" in err and "M_1, M_2, M_3 zero throughout" in err
-    assert not out.exists()
+    assert not (out / "IL.csv").exists()
