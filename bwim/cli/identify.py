@@ -20,8 +20,9 @@ The same path as the Python API: :func:`bwim.io.read_measurements` (the file) th
 (:func:`bwim.record_checks.check_record`) and flags the result (:mod:`bwim.trust`): the printed
 line says ``flagged: ...`` and each warning follows on its own line; ``summary.json`` has the
 ``warnings`` list (empty when nothing is wrong).  Exit codes: 0 success, 2 an error, 3 with
-``--strict`` when the result is flagged (the outputs are written all the same).  Only the options given on the command line are passed on, so each
-method's own defaults (and the problem's ``[identification]`` table) apply otherwise; they are
+``--strict`` when the result is flagged (the outputs are written all the same).
+
+Only the options given on the command line are passed on, so each method's own defaults (and the problem's ``[identification]`` table) apply otherwise; they are
 resolved (:func:`bwim.estimators.settings.settings_for`) before the measurements are read, so an
 option that does not apply to the method is refused first.
 """
