@@ -22,9 +22,10 @@ line says ``flagged: ...`` and each warning follows on its own line; ``summary.j
 ``warnings`` list (empty when nothing is wrong).  Exit codes: 0 success, 2 an error, 3 with
 ``--strict`` when the result is flagged (the outputs are written all the same).
 
-Only the options given on the command line are passed on, so each method's own defaults (and the problem's ``[identification]`` table) apply otherwise; they are
-resolved (:func:`bwim.estimators.settings.settings_for`) before the measurements are read, so an
-option that does not apply to the method is refused first.
+Only the options given on the command line are passed on, so each method's own defaults (and the
+problem's ``[identification]`` table) apply otherwise; they are resolved
+(:func:`bwim.estimators.settings.settings_for`) before the measurements are read, so an option
+that does not apply to the method is refused first.
 """
 from __future__ import annotations
 
