@@ -463,13 +463,14 @@ def test_simulate_writes_no_carriage_return_into_a_log(run, tmp_path, capsys):
 def test_long_solves_report_progress_only_when_asked(run, capsys):
     problem = bwim.load_problem(run["problem"])
     record = bwim.io.read_measurements(run["measurements"], problem)
+    grid = [1e-4, 1e-3, 1e-2, 1e-1, 1.0]
     calls = []
-    bwim.identify(problem, record, method="dp", progress=lambda *a: calls.append(a))
-    assert calls[-1] == (25, 25, "gcv over the lambda grid") and len(calls) == 25
+    bwim.identify(problem, record, method="dp", lambda_grid=grid, progress=lambda *a: calls.append(a))
+    assert calls == [(k, 5, "gcv over the lambda grid") for k in range(1, 6)]
     calls.clear()
     bwim.identify(problem, record, method="mhe", regularization=1.0, progress=lambda *a: calls.append(a))
     assert calls and calls[-1][2] == "MHE windows" and calls[-1][0] == calls[-1][1]
-    bwim.identify(problem, record, method="dp")                 # silent by default
+    bwim.identify(problem, record, method="dp", lambda_grid=grid)   # silent by default
     assert capsys.readouterr().err == ""
 
 
