@@ -220,8 +220,10 @@ def test_a_second_study_into_the_same_out_is_refused_naming_the_lock_and_its_pid
         assert str(lock_path) in err and f"process {p.pid}" in err
         assert (out / "results.csv").stat().st_ino == inode       # the first run's file untouched
         wait_for(lambda: rows_written(out), what="a first row")
-        os.kill(p.pid, signal.SIGTERM)
-        assert p.wait(timeout=30) == 130
+        os.kill(p.pid, signal.SIGTERM)               # in-process (--workers 0): between scenarios
+        assert p.wait(timeout=60) == 130
+        err = (tmp_path / "stderr.txt").read_text()
+        assert "Traceback" not in err and "Error" not in err, err
         assert len(study.read_rows(out / "results.csv")) >= 1    # its rows are in the file, not lost
     finally:
         stop(p)
@@ -265,17 +267,35 @@ def test_a_task_error_in_a_worker_is_raised_in_the_parent_after_the_results_befo
     assert got == [1, 4]
 
 
-def test_interruptible_turns_sigterm_into_keyboard_interrupt_once():
+def test_a_signal_is_raised_at_once_while_waiting_on_workers_and_between_scenarios_otherwise():
     previous = signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
-        with workers.interruptible():
+        with workers.interruptible(), workers.raising_at_once():
             os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(1.0)
+            time.sleep(2.0)
+            raise AssertionError("not raised at once")
     assert signal.getsignal(signal.SIGTERM) is previous
-    with workers.interruptible():                 # the cleanup after the first is not interrupted
-        try:
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.5)
-        except KeyboardInterrupt:
-            os.kill(os.getpid(), signal.SIGTERM)  # a second one, while "cleaning up": ignored
-            time.sleep(0.5)
+    reached = []
+    with pytest.raises(KeyboardInterrupt):
+        with workers.interruptible():
+            os.kill(os.getpid(), signal.SIGTERM)    # "inside CasADi": deferred
+            time.sleep(0.2)
+            reached.append("after the signal")
+            workers.check()                          # the next scenario boundary
+            reached.append("after check")
+    assert reached == ["after the signal"]
+    assert signal.getsignal(signal.SIGTERM) is previous
+
+
+def test_a_second_signal_ends_the_process_at_once_without_a_traceback():
+    code = ("import os, signal, time\n"
+            "from bwim.studies.workers import interruptible\n"
+            "with interruptible():\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    time.sleep(0.2)\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    time.sleep(20)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)),
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == -signal.SIGTERM and "Traceback" not in r.stderr
+    assert "interrupt again to stop at once" in r.stderr

@@ -29,19 +29,21 @@ def run(args) -> int:
     """Run ``bwim study`` for parsed ``args`` (see :func:`add_parser`); returns 0, or 130 when
     interrupted."""
     from bwim.studies.study import RESULTS_FILE, load_study, run_study
+    from bwim.studies.workers import interruptible
 
+    study = out = None
     try:
-        study = load_study(args.study)
+        with interruptible():            # SIGTERM as Ctrl-C, raised where CasADi is not running
+            study = load_study(args.study)
+            out = Path(args.out or Path("out") / study.name)
+            result = run_study(study, out, scheduler=args.scheduler, workers=args.workers, limit=args.limit)
     except KeyboardInterrupt:
-        print("\nstudy: interrupted while loading the study file; nothing was written", file=sys.stderr)
-        return 130
-    out = Path(args.out or Path("out") / study.name)
-    try:
-        result = run_study(study, out, scheduler=args.scheduler, workers=args.workers, limit=args.limit)
-    except KeyboardInterrupt:
-        print(f"\nstudy {study.name}: interrupted; the rows written so far are kept in "
-              f"{out / RESULTS_FILE}: run the same command again to compute only the rest",
-              file=sys.stderr)
+        if study is None:
+            print("\nstudy: interrupted while loading the study file; nothing was written", file=sys.stderr)
+        else:
+            print(f"\nstudy {study.name}: interrupted; the rows written so far are kept in "
+                  f"{out / RESULTS_FILE}: run the same command again to compute only the rest",
+                  file=sys.stderr)
         return 130
     print(f"study {study.name}: {result.computed} rows computed, {result.reused} already in "
           f"{result.out / RESULTS_FILE}, {result.wall_time_s:.1f} s on "

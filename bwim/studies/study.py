@@ -80,7 +80,7 @@ import time
 import numpy as np
 
 from bwim.studies.lock import LOCK_FILE, StudyLocked, locked  # noqa: F401 - LOCK_FILE, StudyLocked re-exported
-from bwim.studies.workers import interruptible
+from bwim.studies.workers import check as check_interrupt, interruptible, raising_at_once
 
 RESULTS_FILE = "results.csv"
 REPORT_FILE = "report.md"
@@ -664,6 +664,7 @@ def check_scenarios(study: Study, n: int) -> tuple[int, int]:
 
     n_axles = n_groups = 0
     for i in range(n):
+        check_interrupt()
         scen = study.scenarios[i]
         problem = study.scenarios.problem(scen)
         if i:                                     # scenario 0's were checked by load_study in full
@@ -722,7 +723,9 @@ class StudyRun:
 def _execute_local(tasks, workers: int, on_rows):
     if workers == 0:
         for task in tasks:
+            check_interrupt()            # a signal is raised between scenarios, not inside CasADi
             on_rows(run_scenario(task))
+        check_interrupt()
         return
     from bwim.studies.workers import run_in_processes
 
@@ -759,8 +762,9 @@ def _execute_dask(tasks, client, on_rows):
 
     futures = client.map(run_scenario, tasks, pure=False,
                          key=[f"bwim-study-{t['scenario']}-{t['hash']}-{time.time_ns()}" for t in tasks])
-    for fut in as_completed(futures):
-        on_rows(fut.result())
+    with raising_at_once():              # here the main thread only waits and writes rows
+        for fut in as_completed(futures):
+            on_rows(fut.result())
 
 
 def run_study(study: Study, out, scheduler=None, workers: int | None = None, limit: int | None = None,
@@ -770,7 +774,8 @@ def run_study(study: Study, out, scheduler=None, workers: int | None = None, lim
     The scenarios to run (the first ``limit``) are checked (:func:`check_scenarios`) before
     anything is written; ``out`` is locked for the run (:func:`bwim.studies.lock.locked`: a second
     run into it raises :class:`~bwim.studies.lock.StudyLocked`).  SIGTERM, like Ctrl-C, raises
-    KeyboardInterrupt here after the workers are stopped; the rows written so far are kept.
+    KeyboardInterrupt here after the workers are stopped (with ``workers = 0``, after the current
+    scenario: :func:`bwim.studies.workers.interruptible`); the rows written so far are kept.
 
     Parameters
     ----------

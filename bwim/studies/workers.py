@@ -16,8 +16,10 @@ are armed by the worker's first lines, before anything of bwim is imported: ``im
 7 s (measured on 2 shared cores; 0.4 s once armed first).  A worker ignores SIGINT: Ctrl-C reaches the whole process group, and the parent stops the workers.
 With the workers gone, multiprocessing's resource tracker sees its pipe close and exits too.
 
-:func:`interruptible` turns SIGTERM into KeyboardInterrupt once, and ignores further SIGINT/SIGTERM
-while the run cleans up, so an interrupted run ends in one clean message.
+:func:`interruptible` turns SIGTERM, like SIGINT, into one KeyboardInterrupt, raised at once where
+the main thread only waits on its workers (:func:`raising_at_once`) and otherwise at the next
+:func:`check`, between scenarios: raised inside a CasADi call it came out as a ``SystemError``
+with a traceback (``--workers 0``).  A second signal ends the process by its default action.
 """
 from __future__ import annotations
 
@@ -142,7 +144,6 @@ def run_in_processes(fn, tasks, n: int, on_result, describe=str) -> None:
     KeyboardInterrupt included, the workers are terminated before it propagates.
     """
     import multiprocessing as mp
-    from multiprocessing.connection import wait
 
     ctx = mp.get_context("spawn")
     tasks = iter(tasks)
@@ -152,7 +153,7 @@ def run_in_processes(fn, tasks, n: int, on_result, describe=str) -> None:
     procs, conns, busy = [], [], {}
     graceful = False
     try:
-        with _sigint_ignored():
+        with raising_at_once(), _sigint_ignored():
             for _ in first:
                 parent_end, child_end = ctx.Pipe(duplex=True)
                 scope = {"conn": child_end, "parent_pid": os.getpid(), "poll_s": PARENT_POLL_S,
@@ -162,36 +163,44 @@ def run_in_processes(fn, tasks, n: int, on_result, describe=str) -> None:
                 child_end.close()
                 procs.append(p)
                 conns.append(parent_end)
-        for conn, task in zip(conns, first):
-            conn.send(task)
-            busy[conn] = task
-        by_sentinel = {p.sentinel: (p, c) for p, c in zip(procs, conns)}
-        while busy:
-            ready = wait(list(busy) + [p.sentinel for p, c in zip(procs, conns) if c in busy])
-            for r in ready:
-                if r in by_sentinel:
-                    p, c = by_sentinel[r]
-                    if c in busy and not c.poll():
-                        _died(p, busy[c], describe)
-                    continue
-                try:
-                    reply = r.recv()
-                except (EOFError, OSError):
-                    p = procs[conns.index(r)]
-                    p.join(1.0)
-                    _died(p, busy[r], describe)
-                if reply[0] == "error":
-                    raise reply[1] from RuntimeError(f"in the worker process:\n{reply[2]}")
-                on_result(reply[1])
-                nxt = next(tasks, None)
-                if nxt is None:
-                    del busy[r]
-                else:
-                    r.send(nxt)
-                    busy[r] = nxt
+        with raising_at_once():
+            _serve(procs, conns, first, tasks, busy, on_result, describe)
         graceful = True
     finally:
         _stop(procs, conns, graceful)
+
+
+def _serve(procs, conns, first, tasks, busy, on_result, describe) -> None:
+    """Hand the tasks to the workers as they finish, until every result is in."""
+    from multiprocessing.connection import wait
+
+    for conn, task in zip(conns, first):
+        conn.send(task)
+        busy[conn] = task
+    by_sentinel = {p.sentinel: (p, c) for p, c in zip(procs, conns)}
+    while busy:
+        ready = wait(list(busy) + [p.sentinel for p, c in zip(procs, conns) if c in busy])
+        for r in ready:
+            if r in by_sentinel:
+                p, c = by_sentinel[r]
+                if c in busy and not c.poll():
+                    _died(p, busy[c], describe)
+                continue
+            try:
+                reply = r.recv()
+            except (EOFError, OSError):
+                p = procs[conns.index(r)]
+                p.join(1.0)
+                _died(p, busy[r], describe)
+            if reply[0] == "error":
+                raise reply[1] from RuntimeError(f"in the worker process:\n{reply[2]}")
+            on_result(reply[1])
+            nxt = next(tasks, None)
+            if nxt is None:
+                del busy[r]
+            else:
+                r.send(nxt)
+                busy[r] = nxt
 
 
 def _died(p, task, describe) -> None:
@@ -202,26 +211,78 @@ def _died(p, task, describe) -> None:
                      f"{describe(task)}")
 
 
+class _Interrupts:
+    """The state of an :func:`interruptible` block: the signal received, whether the run is
+    stopping, and how deep in :func:`raising_at_once` regions the main thread is."""
+
+    def __init__(self):
+        self.pending = None
+        self.stopping = False
+        self.safe = 0
+
+
+_ACTIVE: list[_Interrupts] = []
+
+
 @contextmanager
 def interruptible():
-    """SIGTERM raises KeyboardInterrupt, as SIGINT does, once; later SIGINT/SIGTERM are ignored
-    until the block ends (the run is cleaning up).  A no-op outside the main thread."""
-    if threading.current_thread() is not threading.main_thread():
+    """SIGINT and SIGTERM stop the run as KeyboardInterrupt, raised where that is safe.
+
+    Inside :func:`raising_at_once` (the parent waiting on its workers' pipes, or writing rows) it
+    is raised at once.  Elsewhere it is deferred to the next :func:`check` (between scenarios):
+    raised inside a CasADi call, a KeyboardInterrupt surfaces as ``SystemError: <function
+    DM.__array__> returned a result with an exception set``, with a traceback.  A second signal
+    while the run stops ends the process at once by the signal's default action (no traceback; the
+    rows written are kept, the lock is left stale for the next run to take over).  Re-entrant; a
+    no-op outside the main thread.
+    """
+    if threading.current_thread() is not threading.main_thread() or _ACTIVE:
         yield
         return
+    state = _Interrupts()
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    fired = []
 
     def handler(signum, frame):
-        if fired:
+        if state.stopping or state.pending is not None:
+            signal.signal(signum, signal.SIG_DFL)          # asked twice: stop now
+            os.kill(os.getpid(), signum)
             return
-        fired.append(signum)
-        raise KeyboardInterrupt
+        state.pending = signum
+        if state.safe:
+            state.stopping = True
+            raise KeyboardInterrupt
+        os.write(2, b"\nstudy: stopping after the current scenario (interrupt again to stop at once)\n")
 
+    _ACTIVE.append(state)
     for s in previous:
         signal.signal(s, handler)
     try:
         yield
+        check()                                  # a signal during the block's last stretch
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        _ACTIVE.clear()
+
+
+def check() -> None:
+    """Raise KeyboardInterrupt if a signal came in an :func:`interruptible` block."""
+    if _ACTIVE and _ACTIVE[0].pending is not None and not _ACTIVE[0].stopping:
+        _ACTIVE[0].stopping = True
+        raise KeyboardInterrupt
+
+
+@contextmanager
+def raising_at_once():
+    """A region where the main thread runs no CasADi (it waits on pipes, writes rows): a signal
+    raises KeyboardInterrupt at once."""
+    if not _ACTIVE or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    state = _ACTIVE[0]
+    check()
+    state.safe += 1
+    try:
+        yield
+    finally:
+        state.safe -= 1
