@@ -12,6 +12,7 @@ from bwim.estimators.settings import METHODS, resolve
 from bwim.problem import Problem
 from bwim.record import Record
 from bwim.record_checks import check_record
+from bwim.estimators.preflight import check_method
 from bwim.trust import result_warnings
 
 
@@ -57,6 +58,7 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
         with reporting(progress):
             return identify(problem, record, method, settings, **options)
     settings = resolve(method, problem, settings, options)
+    check_method(method, settings, problem)       # solver options, bounds, B: before the record
     check_record(problem, record, method)          # what `bwim identify` checks, before any solve
     if method == "static":
         from bwim.estimators.static import identify_static
@@ -70,4 +72,5 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
         from bwim.estimators.mhe import identify_mhe
 
         estimate = identify_mhe(problem, record, settings)
-    return replace(estimate, warnings=result_warnings(problem, record, estimate))
+    lines = getattr(settings, "influence_lines", None)          # Method II: the FE beam's
+    return replace(estimate, warnings=result_warnings(problem, record, estimate, lines))

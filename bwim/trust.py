@@ -78,11 +78,26 @@ HOGGING_BALANCE = -0.5
 sign of gauges wired the wrong way round.  Measured: sagging records +0.994 to +0.999 (reference,
 the bundled measured and five-axle records), the sign-flipped reference -0.999, noise only -0.07."""
 
+ENTRY_TIME_RESIDUAL_RATIO = 0.8
+"""A record that Method I's unconstrained fit explains with a residual below this fraction of the
+given timing's once the whole crossing is moved in time (:func:`arrival_offset`) is flagged: the
+record's clock or the problem's ``entry_time`` is off.  Measured (relative residual at the best
+offset / at the given one): 110 clean records, the bundled problems at 200 Hz with 0-10 % noise and
+seeds 1-3, 0.921 (two moving forces, whose loads vary; best offset +73 ms) to 1.00, 0.97 on ISO-C at
+10 m/s; the reference at 200 Hz with 2 % noise delayed by 5, 10 and 20 samples 0.84, 0.68 and 0.56
+(at 5 % noise 0.89, 0.76 and 0.63; at 20 % noise a 20-sample delay gives 0.90).  Flagged from 10
+samples (50 ms, 1 m at 20 m/s) at up to 5 % noise.  Not flagged, the limit: a 5-sample delay (25 ms)
+moves ~20 kN between the reference truck's axles (88.4 / 115.5 kN for 110.3 / 93.1; the gross
+stays within 0.1 %); a 20-sample delay, flagged, moves ~85 kN."""
+
+ENTRY_TIME_SEARCH_FRACTION = 0.5
+"""The timing search covers +- this fraction of the time the event is on the bridge."""
+
 BOUND_TOLERANCE = 1e-6
 """A weight within this fraction of the bound's magnitude (at least 1 N) sits at the bound."""
 
 CODES = ("weight_at_bound", "weight_not_finite", "weight_not_positive", "weight_implausible",
-         "fit_residual", "no_signal", "lambda_at_grid_end", "criterion_not_finite", "sparse_record")
+         "fit_residual", "no_signal", "lambda_at_grid_end", "criterion_not_finite", "sparse_record", "entry_time_mismatch")
 """Every warning code, in the order :func:`result_warnings` checks them."""
 
 
@@ -136,6 +151,43 @@ def samples_on_span(problem, t) -> np.ndarray:
     """Samples of ``t`` at which each axle of the event is on the span."""
     x = problem.axle_positions(np.asarray(t, dtype=float))
     return ((x >= 0) & (x <= problem.bridge.span)).sum(axis=0)
+
+
+def _relative_residuals(problem, t, z, il, offsets) -> np.ndarray:
+    """Relative residual of the unconstrained least-squares fit ``Z ~ A(t - d) N`` (Eq. 3.58 with
+    B = I and no bounds) for each offset ``d`` [s] of the whole event in time."""
+    z = z / np.max(np.abs(z))                       # scaled: no overflow, units irrelevant
+    x = problem.axle_positions((t[None, :] - np.asarray(offsets)[:, None]).ravel())
+    a = il(x).reshape(len(offsets), t.size, x.shape[1], z.shape[1])            # (o, t, n, k)
+    gram = np.einsum("otnk,otmk->onm", a, a)
+    rhs = np.einsum("otnk,tk->on", a, z)
+    zz = float(np.sum(z * z))
+    out = np.empty(len(offsets))
+    for o in range(len(offsets)):                   # a few small (n, n) solves
+        n_hat = np.linalg.lstsq(gram[o], rhs[o], rcond=None)[0]
+        out[o] = np.sqrt(max(zz - rhs[o] @ n_hat, 0.0) / zz)
+    return out
+
+
+def arrival_offset(problem, record, influence_lines=None) -> tuple[float, float, float]:
+    """The time shift ``d`` [s] of the whole event that best explains the record, by Method I's
+    unconstrained fit over a grid of shifts (:data:`ENTRY_TIME_SEARCH_FRACTION` of the time on the
+    bridge either way, refined to a tenth of the grid step): ``(d, residual at d, residual at 0)``,
+    relative residuals.  ``d > 0``: the record's crossing comes later than the problem says."""
+    from bwim import influence
+
+    t = np.asarray(record.t, dtype=float)
+    z = np.asarray(record.measured_moments, dtype=float)
+    il = influence.resolve(problem, influence_lines)
+    start, end = problem.time_on_bridge
+    reach = ENTRY_TIME_SEARCH_FRACTION * (end - start)
+    coarse = np.linspace(-reach, reach, 121)        # contains 0
+    r = _relative_residuals(problem, t, z, il, coarse)
+    step = coarse[1] - coarse[0]
+    fine = coarse[int(np.argmin(r))] + np.linspace(-step, step, 21)
+    rf = _relative_residuals(problem, t, z, il, fine)
+    best = int(np.argmin(rf))
+    return float(fine[best]), float(rf[best]), float(r[60])
 
 
 # ====================================================================== the checks
@@ -274,6 +326,19 @@ def _signal_check(record, sparse: bool) -> tuple[ResultWarning | None, bool]:
                                       f"indistinguishable from noise; {cause}"), silent
 
 
+def _arrival_check(problem, record, influence_lines) -> ResultWarning | None:
+    offset, best, given = arrival_offset(problem, record, influence_lines)
+    if not (best < ENTRY_TIME_RESIDUAL_RATIO * given):
+        return None
+    when = "later" if offset > 0 else "earlier"
+    entry = ", ".join(f"{p.entry_time:g}" for p in problem.passages)
+    return ResultWarning("entry_time_mismatch",
+                         f"the record fits the crossing best {abs(offset) * 1e3:.0f} ms {when} than the "
+                         f"problem's entry_time ({entry} s): Method I's residual {best:.3f} there against "
+                         f"{given:.3f} at the given time (below {ENTRY_TIME_RESIDUAL_RATIO:g} x); is the "
+                         f"record's clock or the entry time off? The weights move with it")
+
+
 def _lambda_checks(record, estimate) -> list[ResultWarning]:
     sel = estimate.lambda_selection
     if sel is None or sel.rule == "given" or not sel.grid:
@@ -326,7 +391,7 @@ def _sparse_checks(problem, record, estimate) -> list[ResultWarning]:
     return out
 
 
-def result_warnings(problem, record, estimate) -> tuple[ResultWarning, ...]:
+def result_warnings(problem, record, estimate, influence_lines=None) -> tuple[ResultWarning, ...]:
     """The warnings the record raises against ``estimate`` (empty when nothing is wrong).
 
     Checked, in the order of :data:`CODES`: a weight at a bound (Method I's active bounds, the
@@ -336,7 +401,9 @@ def result_warnings(problem, record, estimate) -> tuple[ResultWarning, ...]:
     signal-to-noise ratio below :data:`MIN_SIGNAL_TO_NOISE` or an all-zero record; Method II's
     lambda at an end of its grid or its criterion not finite; an axle on the span for fewer than
     :data:`MIN_SAMPLES_ON_SPAN` samples, or (Method II) a sampling rate under
-    :data:`NYQUIST_FACTOR` times the bridge's first natural frequency.
+    :data:`NYQUIST_FACTOR` times the bridge's first natural frequency; the record explained
+    clearly better with the crossing moved in time (:data:`ENTRY_TIME_RESIDUAL_RATIO`, checked with
+    ``influence_lines``, :func:`bwim.influence.resolve`'s argument, when the record has a signal).
     """
     weights = np.asarray(estimate.axle_weights, dtype=float)
     sparse = _sparse_checks(problem, record, estimate)
@@ -347,4 +414,6 @@ def result_warnings(problem, record, estimate) -> tuple[ResultWarning, ...]:
     out.append(signal)
     out += _lambda_checks(record, estimate)
     out += sparse
+    if not (silent or sparse or signal):
+        out.append(_arrival_check(problem, record, influence_lines))
     return tuple(w for w in out if w is not None)

@@ -480,3 +480,17 @@ def test_simulating_a_geometry_only_problem_is_a_clear_error(tmp_path, capsys):
         bwim.simulate(problem)
     code = cli.main(["simulate", str(ROOT / "problems" / "static_5axle.toml"), "--out", str(tmp_path / "o")])
     one_line_error(capsys, code, "axle geometry only")
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["identify", "p.toml"], "the following arguments are required: --measurements, --out"),
+    (["identify", "p", "--measurements", "m", "--out", "o", "--modes", "x"], "argument --modes: invalid int value: 'x'"),
+    (["weigh-all"], "argument command: invalid choice: 'weigh-all'"),
+])
+def test_a_usage_error_is_one_line_naming_the_option_and_where_the_usage_is(capsys, argv, says):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and says in err, err
+    assert err.rstrip().endswith("--help)")

@@ -19,8 +19,7 @@ a time limit.  Each run must end in
 
 * exit 0: ``simulate``'s measurements finite; ``identify``'s weights finite and, unless
   ``summary.json``'s ``warnings`` flag the result, positive and within 25 % of the true static
-  axle loads (the record's own truth: a clean run of the base case is within 1.5 %; after a
-  shift of the record in time only the gross, :data:`TIMING_FAULTS`);
+  axle loads (the record's own truth: a clean run of the base case is within 1.5 %);
 * exit 2 with one line on stderr, ``bwim <command>: error: ...``, at most 1000 characters
   (values are truncated, never echoed whole);
 * with ``--strict`` (when ``identify`` has it) its exit code for a flagged result;
@@ -79,15 +78,6 @@ ADDRESS_SPACE_HEADROOM = 3 * 2**30
 WEIGHT_TOLERANCE = 0.25
 """An unflagged estimate further than this from the true static axle loads is nonsense (the base
 record gives 0.2 to 1.5 % with either method)."""
-
-TIMING_FAULTS = ("shift signal", "shift t")
-"""Record faults after which only the gross weight is held to :data:`WEIGHT_TOLERANCE`: a crossing
-a little earlier or later than the problem's timing moves weight between the axles while the record
-hardly contradicts it (the base record delayed by 20 samples, 0.1 s or 2 m: Method I 23.5 and
-176.6 kN for 110.3 and 93.1, relative residual 0.064 against 0.031 on time, far below what clean
-rough-road cases reach, 0.23); the gross (200.1 kN for 203.4) stays right.  Larger shifts are
-flagged (0.2 s: a weight at 0; 0.5 s: the residual).  The gap is kept in view, axle by axle, by
-:func:`test_a_record_shifted_by_a_few_samples_gives_the_axle_weights_or_a_flag` (xfail)."""
 
 STRICT_EXIT = 3
 """``bwim identify --strict``'s exit code for a flagged result."""
@@ -432,10 +422,8 @@ def strict_supported() -> bool:
 STRICT = strict_supported()
 
 
-def verdict(command: str, argv: list[str], out: Path, true_weights=None,
-            gross_only: bool = False) -> str | None:
-    """Run ``argv`` and return what is wrong with the outcome, or None when it is acceptable
-    (``gross_only``: only the gross weight is compared with the truth, see :data:`TIMING_FAULTS`)."""
+def verdict(command: str, argv: list[str], out: Path, true_weights=None) -> str | None:
+    """Run ``argv`` and return what is wrong with the outcome, or None when it is acceptable."""
     rc, stderr, exc = run_cli(argv)
     if exc is not None:
         return f"{type(exc).__name__}: {str(exc)[:200]}"
@@ -472,10 +460,8 @@ def verdict(command: str, argv: list[str], out: Path, true_weights=None,
         return f"exit 0, unflagged, weights {kn} kN"
     if true_weights is not None:
         true_weights = np.asarray(true_weights, dtype=float)
-        compared = (np.array([gross]), np.array([true_weights.sum()])) if gross_only else \
-            (weights, true_weights)
         if weights.shape == true_weights.shape and np.any(
-                np.abs(compared[0] / compared[1] - 1) > WEIGHT_TOLERANCE):
+                np.abs(weights / true_weights - 1) > WEIGHT_TOLERANCE):
             return (f"exit 0, unflagged, weights {kn} kN against the true "
                     f"{[round(float(w) / 1e3, 2) for w in true_weights]} kN")
     return None
@@ -545,11 +531,9 @@ def check_record(base_case, mutations, byte_mutation) -> list[str]:
         tmp = Path(tmp)
         measurements = tmp / "measurements.csv"
         measurements.write_bytes(mutate_record(base_measurements.read_text(), mutations, byte_mutation))
-        gross_only = any(kind in TIMING_FAULTS for kind, _ in mutations)
         for method in METHODS:
             out = tmp / method
-            bad = verdict("identify", identify_argv(problem, measurements, method, out), out, truth,
-                          gross_only)
+            bad = verdict("identify", identify_argv(problem, measurements, method, out), out, truth)
             if bad:
                 findings.append(f"identify --method {method}: {bad}")
     return findings
@@ -571,16 +555,13 @@ def test_a_faulty_measurements_file_ends_in_a_result_a_clear_error_or_a_flag(bas
     assert not findings, f"measurement mutations {mutations!r}, bytes {byte_mutation!r}: {findings}"
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known gap, left open: a record shifted by a few samples against the problem's entry_time is "
-    "weighed without a flag (20 samples, 0.1 s at 200 Hz: Method I 23.5/176.6 kN, DP+USC 25.8/175.8 kN "
-    "against 110.3/93.1 kN, fit residual below the flag's threshold); finding the arrival from the "
-    "signals belongs to the geometry-free weighing"))
-def test_a_record_shifted_by_a_few_samples_gives_the_axle_weights_or_a_flag(base_case, tmp_path):
-    """The gap :data:`TIMING_FAULTS` leaves out of the fuzz property, checked axle by axle."""
+@pytest.mark.parametrize("samples", [-20, 20])
+def test_a_record_shifted_by_a_few_samples_gives_the_axle_weights_or_a_flag(base_case, tmp_path, samples):
+    """0.1 s at 200 Hz, which moves ~85 kN between the axles: flagged (bwim.trust's
+    ``entry_time_mismatch``), not weighed as a success."""
     problem, base_measurements, truth = base_case
     measurements = tmp_path / "measurements.csv"
-    measurements.write_bytes(mutate_record(base_measurements.read_text(), [("shift signal", 20)], None))
+    measurements.write_bytes(mutate_record(base_measurements.read_text(), [("shift signal", samples)], None))
     findings = [f"{method}: {bad}" for method in METHODS
                 if (bad := verdict("identify", identify_argv(problem, measurements, method, tmp_path / method),
                                    tmp_path / method, truth))]
@@ -643,11 +624,8 @@ def test_the_harness_reports_an_escaped_exception_a_hang_a_long_or_second_line_a
                       writes([110e3, 94e3], [])):
         fake(behaviour)
         assert verdict("identify", argv, tmp_path, [110e3, 93e3]) is None
-    fake(writes([23.5e3, 176.6e3]))                 # a record shifted in time: only the gross
+    fake(writes([23.5e3, 176.6e3]))                 # the gross right, the axles not
     assert "against the true" in verdict("identify", argv, tmp_path, [110e3, 93e3])
-    assert verdict("identify", argv, tmp_path, [110e3, 93e3], gross_only=True) is None
-    fake(writes([0.1e3, 0.1e3]))
-    assert "against the true" in verdict("identify", argv, tmp_path, [110e3, 93e3], gross_only=True)
 
 
 def test_the_mutations_do_what_they_say():

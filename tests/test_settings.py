@@ -302,12 +302,12 @@ def test_another_methods_option_is_refused_naming_the_method_and_its_options(met
 # ---------------------------------------------------------------------------- the issue's four
 def test_the_issues_four_mistakes_each_give_the_one_line_error_naming_the_key(tmp_path, capsys):
     base = ["identify", str(REF_PATH), "--measurements", str(tmp_path / "absent.csv"), "--out", str(tmp_path / "o")]
-    for extra, key in ((["--method", "static", "--modes", "10"], "modes"),
-                       (["--method", "static", "--lambda", "gcv"], "regularization")):
+    for extra, flag in ((["--method", "static", "--modes", "10"], "--modes"),
+                        (["--method", "static", "--lambda", "gcv"], "--lambda")):
         assert cli.main(base + extra) == 2                        # refused before the file is read
-        err = capsys.readouterr().err.strip()
-        assert err.startswith("bwim identify: error: identify (method static): options that do not apply: "
-                              f"'{key}';") and "\n" not in err
+        err = capsys.readouterr().err.strip()                     # the command line's own name
+        assert err == (f"bwim identify: error: {flag} does not apply to --method static (its options: "
+                       f"--solver, --influence-lines)")
         assert not (tmp_path / "o").exists()
     with pytest.raises(S.SettingKeyError, match=r"^identify \(method static\): options that do not apply: "
                                                  r"'window'; options of static: "):

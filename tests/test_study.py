@@ -302,3 +302,17 @@ def test_scenarios_are_the_grid_points_first_key_outermost_each_drawn_scenarios_
     points = [(sc.values["bridge.elements"], sc.values["vehicle.cg_from_front_axle"]) for sc in s.scenarios]
     assert points == [p for p in itertools.product([10, 12], [1.8, 2.0, 2.2]) for _ in range(2)]
     assert len({sc.digest for sc in s.scenarios}) == 12
+
+
+def test_a_flagged_result_carries_its_warning_codes_into_the_row_and_the_report(tmp_path):
+    # a weight cap of 20 kN holds every axle of the ~100 kN trucks at its bound
+    path = write_study(tmp_path, extra_methods='[[methods]]\nmethod = "static"\nlabel = "capped"\n'
+                                               'weight_cap = 20000.0\n')
+    out = tmp_path / "out"
+    with redirect_stdout(io.StringIO()):
+        assert cli.main(["study", str(path), "--limit", "1", "--out", str(out), "--workers", "0"]) == 0
+    rows = {r["method"]: r for r in rows_of(out / "results.csv")}
+    assert rows["static"]["warnings"] == ""
+    assert "weight_at_bound" in rows["capped"]["warnings"].split("|")
+    report = (out / "report.md").read_text()
+    assert "1 row(s) flagged by the result checks (bwim.trust: " in report and "weight_at_bound" in report

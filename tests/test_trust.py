@@ -96,6 +96,27 @@ def test_signal_delayed_by_half_a_second_is_flagged_by_every_method():
         assert {"weight_not_positive", "fit_residual"} <= codes(est), method
 
 
+@pytest.mark.parametrize("samples", [-20, -10, 10, 20])
+def test_signal_delayed_by_a_tenth_of_a_second_is_flagged_with_the_delay_by_every_method(samples):
+    z = record().measured_moments
+    pad = np.zeros((abs(samples), z.shape[1]))
+    moved = np.vstack([pad, z[:-samples]]) if samples > 0 else np.vstack([z[-samples:], pad])
+    for method in METHODS:
+        est = identify(variant(moved), method)
+        assert "entry_time_mismatch" in codes(est), (method, [str(w) for w in est.warnings])
+    offset, best, given = trust.arrival_offset(problem(), variant(moved))
+    assert abs(offset - samples / 200.0) <= 2 / 200.0          # found within 2 samples (10 ms)
+    assert best < trust.ENTRY_TIME_RESIDUAL_RATIO * given
+    when = "later" if samples > 0 else "earlier"
+    assert f"ms {when} than the problem's entry_time" in str(est.warnings)
+
+
+def test_arrival_offset_of_the_clean_record_is_within_two_samples():
+    offset, best, given = trust.arrival_offset(problem(), record())
+    assert abs(offset) <= 2 / 200.0
+    assert best <= given and best > 0.95 * given
+
+
 def test_all_zero_record_is_flagged_by_every_method():
     rec = variant(np.zeros_like(record().measured_moments))
     for method in METHODS:
@@ -281,10 +302,11 @@ def test_a_weight_at_method_ones_cap_is_flagged():
 def test_every_threshold_is_a_named_constant_with_its_measurement():
     for name in ("MAX_RELATIVE_RESIDUAL", "MAX_RELATIVE_RESIDUAL_METHOD_TWO", "MIN_SIGNAL_TO_NOISE",
                  "NOISE_FREE_SIGNAL_TO_NOISE", "AXLE_WEIGHT_RANGE_N", "GROSS_WEIGHT_RANGE_N",
-                 "MIN_SAMPLES_ON_SPAN", "NYQUIST_FACTOR"):
+                 "MIN_SAMPLES_ON_SPAN", "NYQUIST_FACTOR", "ENTRY_TIME_RESIDUAL_RATIO"):
         assert hasattr(trust, name)
     source = (ROOT / "bwim" / "trust.py").read_text()
-    for name in ("MAX_RELATIVE_RESIDUAL", "MIN_SIGNAL_TO_NOISE", "AXLE_WEIGHT_RANGE_N"):
+    for name in ("MAX_RELATIVE_RESIDUAL", "MIN_SIGNAL_TO_NOISE", "AXLE_WEIGHT_RANGE_N",
+                 "ENTRY_TIME_RESIDUAL_RATIO"):
         doc = source.split(f"\n{name} = ", 1)[1].split('"""')[1]
         assert "Measured" in doc or "measured" in doc or "Bundled" in doc, name
 
@@ -411,3 +433,30 @@ def test_calibrate_refuses_a_zero_signal_run_naming_the_run_file(tmp_path, capsy
     err = capsys.readouterr().err
     assert "run_2axle_10ms.csv" in err and "M_1, M_2, M_3 zero throughout" in err
     assert not (out / "IL.csv").exists()
+
+
+# ------------------------------------------------------------------ solver options, every path
+def test_a_users_nested_solver_option_replaces_the_default_it_names():
+    from bwim.estimate import SolveError
+    from bwim.estimators.options import merge_options, nested
+
+    assert nested({"ipopt.max_iter": 200, "ipopt": {"tol": 1e-8}, "x": 1}) == \
+        {"ipopt": {"max_iter": 200, "tol": 1e-8}, "x": 1}
+    assert merge_options({"ipopt.max_iter": 200}, {"ipopt": {"max_iter": 1}}) == {"ipopt": {"max_iter": 1}}
+    with pytest.raises(SolveError, match="Maximum_Iterations_Exceeded"):
+        identify(record(), "static", solver_options={"ipopt": {"max_iter": 1}})
+
+
+@pytest.mark.parametrize("options", [{"usc_max_iterations": 1}, {"ipopt": {"nosuch": 1}}])
+def test_an_unknown_solver_option_is_refused_in_one_line_before_the_record_is_read(options, tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"^identification.solver_options = .* \(ipopt\): .*nosuch|"
+                                         r"^identification.solver_options = .*Unknown option: usc_max"):
+        identify(None, "static", solver_options=options)         # no record needed to refuse it
+    prob, meas = write_small_case(tmp_path)
+    key, value = next(iter(options.items()))
+    inline = f"{{ {key} = 1 }}" if not isinstance(value, dict) else "{ ipopt = { nosuch = 1 } }"
+    assert "[identification]" not in prob.read_text()
+    prob.write_text(prob.read_text() + f"\n[identification]\nsolver_options = {inline}\n")
+    assert cli.main(["identify", str(prob), "--measurements", str(meas), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("bwim identify: error: identification.solver_options")

@@ -23,11 +23,19 @@ ERROR_LENGTH = 1000
 """At most this many characters of an error message are printed (the middle is cut)."""
 
 
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line, as bwim's other errors are: the
+    message and where the usage is (argparse prints the whole usage first)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (usage: {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``bwim`` parser: one subcommand a module of :data:`COMMANDS`, and ``--version``."""
     from bwim import __version__
 
-    parser = argparse.ArgumentParser(prog="bwim", description="Bridge weigh-in-motion on CasADi")
+    parser = Parser(prog="bwim", description="Bridge weigh-in-motion on CasADi")
     parser.add_argument("--version", action="version", version=f"bwim {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for command in COMMANDS:

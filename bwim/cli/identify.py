@@ -37,6 +37,23 @@ import numpy as np
 # command-line attribute -> settings field (bwim.estimators.settings); None values are not passed on
 _OPTIONS = {"solver": "solver", "influence_lines": "influence_lines",
             "regularization": "regularization", "modes": "modes", "window": "window"}
+_FLAGS = {"solver": "--solver", "influence_lines": "--influence-lines", "regularization": "--lambda",
+          "modes": "--modes", "window": "--window"}
+
+
+def check_flags(method: str, options: dict) -> None:
+    """Refuse a command-line option that does not apply to ``method``, naming the flag (the
+    settings' own error names the field, which the command line calls otherwise)."""
+    from dataclasses import fields
+
+    from bwim.estimators.settings import settings_class
+
+    names = {f.name for f in fields(settings_class(method))}
+    foreign = [_FLAGS[key] for key in options if key not in names]
+    if foreign:
+        usable = [flag for key, flag in _FLAGS.items() if key in names]
+        raise ValueError(f"{', '.join(foreign)} {'does' if len(foreign) == 1 else 'do'} not apply to "
+                         f"--method {method} (its options: {', '.join(usable) or 'none'})")
 
 
 def estimator_options(args) -> dict:
@@ -139,6 +156,7 @@ def run(args) -> int:
     from bwim.scoring import estimate_load_errors, group_report, on_times, true_axle_weights
     from bwim.scoring import check_truth_covers, weight_error_percent
     from bwim.problem import load_problem
+    from bwim.estimators.preflight import check_method
     from bwim.estimators.settings import settings_for
 
     # the previous run's outputs go first: a rerun that fails leaves none of them behind
@@ -147,7 +165,8 @@ def run(args) -> int:
                                                   getattr(args, "influence_lines", None)])
     problem = load_problem(args.problem)
     options = estimator_options(args)
-    settings_for(args.method, problem, **options)     # refuse a bad option before reading any data
+    check_flags(args.method, options)
+    check_method(args.method, settings_for(args.method, problem, **options), problem)  # before any data
     record = read_measurements(args.measurements)   # checked against the problem by api.identify
     truth = read_truth(args.truth, problem) if getattr(args, "truth", None) else None
     if truth is not None:

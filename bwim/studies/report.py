@@ -91,6 +91,12 @@ def write_report(study, rows, out, run) -> tuple[Path, dict]:
     if failed:
         lines.append(f"- {len(failed)} row(s) failed, left out of the statistics; first: "
                      f"{failed[0]['scenario']} {failed[0]['method']}: {failed[0]['status']}")
+    flagged = [r for r in rows if r["status"] == "ok" and r.get("warnings")]
+    if flagged:
+        codes = sorted({c for r in flagged for c in r["warnings"].split("|")})
+        lines.append(f"- {len(flagged)} row(s) flagged by the result checks (bwim.trust: "
+                     f"{', '.join(codes)}), kept in the statistics; first: {flagged[0]['scenario']} "
+                     f"{flagged[0]['method']}")
     lines += ["", "## COST 323 classes", "", cost323.definition_markdown(study.test_conditions,
                                                                         study.environment), ""]
     lines += ["| method | criterion | n | mean [%] | std [%] | pi0 [%] | delta_min [%] | class |",

@@ -79,6 +79,7 @@ import time
 
 import numpy as np
 
+from bwim.estimators.preflight import one_line
 from bwim.studies.lock import LOCK_FILE, StudyLocked, locked  # noqa: F401 - LOCK_FILE, StudyLocked re-exported
 from bwim.studies.workers import check as check_interrupt, interruptible, raising_at_once
 
@@ -336,62 +337,17 @@ def _method_specs(entries) -> tuple[MethodSpec, ...]:
 def check_methods(methods, problem) -> None:
     """Check every method of a study for ``problem`` before any work: its settings resolved by
     :func:`bwim.estimators.settings.settings_for` (the problem's ``[identification]`` table with
-    the method's options over it), then what needs no record (:func:`_preflight`).  A ValueError
+    the method's options over it), then what needs no record
+    (:func:`bwim.estimators.preflight.check_method`).  A ValueError
     names the method table, the option and the value."""
+    from bwim.estimators.preflight import check_method
     from bwim.estimators.settings import settings_for
 
     for j, m in enumerate(methods):
         try:
-            _preflight(m.method, settings_for(m.method, problem, **m.options), problem)
+            check_method(m.method, settings_for(m.method, problem, **m.options), problem)
         except (ValueError, RuntimeError, OSError) as exc:
-            raise ValueError(f"methods[{j}] ({m.label}): {_one_line(exc)}") from None
-
-
-def _one_line(exc: BaseException, limit: int = 300) -> str:
-    """One line of an error: CasADi's last located message (".../file.cpp:123: what") without its
-    location and its list of suggestions, or the first line."""
-    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-    located = [m.group(1) for ln in lines if (m := re.match(r"^\.\.\./\S+?:\d+: (.*)$", ln))]
-    text = located[-1] if located else (lines[0] if lines else type(exc).__name__)
-    return _short(text, limit)
-
-
-def _preflight(method: str, settings, problem) -> None:
-    """What identifying ``problem`` by ``method`` with ``settings`` checks before its record: the
-    bounds and B against the axles and sensors and a file of influence lines (Method I), and the
-    solver with its options, built on a tiny problem (an unknown qpsol or option is refused by CasADi
-    when it builds, not when it solves)."""
-    import casadi as ca
-
-    if method == "static":
-        from bwim.estimators import static
-
-        static.check_settings(problem, settings)
-        try:
-            static.build_solver(2, len(problem.sensor_positions), problem.n_axles, settings.solver,
-                                settings.qpsol, settings.solver_options)
-        except RuntimeError as exc:
-            raise ValueError(f"identification.solver_options = {_short(settings.solver_options)!s} "
-                             f"({settings.solver}): {_one_line(exc)}") from None
-    elif method == "mhe":
-        from bwim.estimators.mhe import tuned_solver_options
-
-        name = settings.solver
-        if not (ca.has_nlpsol(name) if name == "ipopt" else ca.has_conic(name)):
-            raise ValueError(f"identification.mhe_solver: {name!r} is not available in this CasADi build")
-        if settings.solver_options and name in ("osqp", "ipopt"):
-            # a one-variable problem of the same plugin (hpipm needs its stage structure, and
-            # qpOASES prints a banner, so their options are checked when the windows are built)
-            opts = tuned_solver_options(name, settings.solver_options)
-            x = ca.MX.sym("x")
-            try:
-                if name == "ipopt":
-                    ca.nlpsol("bwim_check", "ipopt", {"x": x, "f": x * x}, opts)
-                else:
-                    ca.conic("bwim_check", name, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, opts)
-            except RuntimeError as exc:
-                raise ValueError(f"identification.mhe_solver_options = {_short(settings.solver_options)!s} "
-                                 f"({name}): {_one_line(exc)}") from None
+            raise ValueError(f"methods[{j}] ({m.label}): {one_line(exc)}") from None
 
 
 def study_from_dict(data: dict, source: Path) -> Study:
@@ -478,6 +434,7 @@ def columns(study: Study, n: int, g: int) -> list[str]:
     cols += [f"err_group_{j}" for j in range(1, g + 1)]
     cols += [f"load_err_{i}" for i in range(1, n + 1)]
     cols += ["iterations", "lambda"] + list(_TIMING_COLUMNS)
+    cols += ["warnings"]                      # the result flags' codes (bwim.trust), "|"-joined
     return cols
 
 
@@ -571,6 +528,7 @@ def _run_scenario(task: dict) -> list[dict]:
         w = np.asarray(est.axle_weights, dtype=float)
         err = weight_error_percent(w, true_w)
         row.update(status="ok", solver=est.solver, solve_time_s=est.time_s,
+                   warnings="|".join(w.code for w in est.warnings),
                    iterations=est.iterations, gross=w.sum(), err_gross=err[-1],
                    **{"lambda": (est.info or {}).get("lambda")})
         row.update({f"N_{i + 1}": v for i, v in enumerate(w)})
@@ -673,7 +631,7 @@ def check_scenarios(study: Study, n: int) -> tuple[int, int]:
                     settings_for(m.method, problem, **m.options)
                 except ValueError as exc:
                     raise ValueError(f"study: scenario {scen.id}: methods[{j}] ({m.label}): "
-                                     f"{_one_line(exc)}") from None
+                                     f"{one_line(exc)}") from None
         n_axles = max(n_axles, problem.n_axles)
         n_groups = max(n_groups, sum(len(g) > 1 for g in axle_groups(problem)))
     return n_axles, n_groups
