@@ -1,7 +1,7 @@
 """Median time of Method II (DP, DP+USC) on the reference record against the dense solve.
 
 The record: ``problems/reference.toml`` with an ISO-A road at 20 m/s, 5 % noise, sampled at
-200 Hz (issue 4's acceptance case); change it with ``--road``, ``--speed``, ``--rate``.
+200 Hz (Method II's accuracy case); change it with ``--road``, ``--speed``, ``--rate``.
 For the full FE model (all DOFs, as nodal [R; R'] with a dense F and as all n_dof modes with F in
 diagonal blocks: the same model, the DP's default) and the truncated modal model (``--modes``,
 static correction on) it prints the median wall time over ``--repeat`` runs of

@@ -1,7 +1,7 @@
-"""Influence-line calibration (issue 8): the example's records and a small study.
+"""Influence-line calibration: the example's records and a small study.
 
     python scripts/calibration_study.py example   # writes problems/calibration/run_*.csv
-    python scripts/calibration_study.py study     # prints the figures of the issue's acceptance
+    python scripts/calibration_study.py study     # prints the study's figures
 
 ``example`` simulates the two calibration runs of problems/calibration/runs.toml (the 2-axle
 truck at 10 and 20 m/s on the partly fixed bridge of problems/calibration/partly_fixed.toml,

@@ -1,6 +1,6 @@
 """Method I, DP, DP+USC and MHE on a grid of speeds, roads and noise from the reference problem.
 
-The grid (issue 5): ``problems/reference.toml`` at speeds 10, 20, 30 m/s, roads smooth, ISO-A,
+The grid: ``problems/reference.toml`` at speeds 10, 20, 30 m/s, roads smooth, ISO-A,
 ISO-B, noise 0 and 5 %, sampled at ``--rate`` (200 Hz).  Each record is simulated by the forward
 model (the half-car on the road, so the axle forces are the truth) and identified by
 

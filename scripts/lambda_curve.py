@@ -1,4 +1,4 @@
-"""Draw the L-curve and the DP / DP+USC errors against lambda (issue 4, item 4).
+"""Draw the L-curve and the DP / DP+USC errors against lambda.
 
 For a simulated record (default: ``problems/two_moving_forces.toml`` as it is; any problem with
 ``--set section.key=value`` changes) it sweeps lambda over a grid and writes

@@ -242,7 +242,7 @@ def check_finite_number(name, value):
 
 @dataclass(frozen=True)
 class RigidBodyVehicle:
-    """A vehicle assembled from rigid bodies, axles and articulations (issue 7).
+    """A vehicle assembled from rigid bodies, axles and articulations.
 
     DOFs: per body its bounce ``y_b`` and pitch ``theta_b`` (signs as the half-car: a point
     ``d`` behind the front axle moves down by ``y_b + theta_b (d - cg_b)``), then one vertical DOF
