@@ -124,6 +124,9 @@ class Explanation:
 
 
 def _fmt_options(opts: dict, indent: str = "    ") -> list[str]:
+    # Ipopt's own options as CasADi users write them, "ipopt.tol" (the estimators hold them nested)
+    opts = {**{k: v for k, v in opts.items() if k != "ipopt" or not isinstance(v, dict)},
+            **({f"ipopt.{k}": v for k, v in opts["ipopt"].items()} if isinstance(opts.get("ipopt"), dict) else {})}
     out = []
     for k in sorted(opts):
         v = opts[k]
