@@ -33,7 +33,7 @@ SAMPLES = {
     (S.StaticSettings, "influence_lines"): ("closed-form", "closed-form"),
     (S.StaticSettings, "weights"): ([1.0, 2.0, 1.0], (1.0, 2.0, 1.0)),
     (S.StaticSettings, "qpsol"): ("osqp", "osqp"),
-    (S.StaticSettings, "solver_options"): ({"max_iter": 50}, {"max_iter": 50}),
+    (S.StaticSettings, "solver_options"): ({"ipopt": {"max_iter": 50}}, {"ipopt": {"max_iter": 50}}),
     (S.MethodTwoSettings, "regularization"): (1e-3, 1e-3),
     (S.MethodTwoSettings, "lambda_grid"): ([1.0, 1e-4, 1e-3, 1e-2, 1e-1], (1e-4, 1e-3, 1e-2, 1e-1, 1.0)),
     (S.MethodTwoSettings, "modes"): (6, 6),
