@@ -96,14 +96,17 @@ class SimulationSettings:
         ``modes_resolved`` bridge modes.
     tail : free vibration after the rear axle has left [s].
     modes_resolved : bridge modes the time step must resolve.
-    backend : "casadi" (default: the MX graph) or "compiled" (the same graph generated as C,
-        compiled once per structure with the machine's C compiler; see :mod:`bwim.model.compiled`).
+    backend : "auto" (default: "compiled" when a C compiler is on PATH, the first crossing of a
+        new structure through the MX graph while its library compiles; else "casadi" with a
+        one-line note), "casadi" (the MX graph) or "compiled" (the same graph generated as C,
+        compiled once per structure with the machine's C compiler and kept on disk; see
+        :mod:`bwim.model.compiled`).  The record is the same to round-off.
     """
 
     time_step: float | None = None
     tail: float = 0.0
     modes_resolved: int = 3
-    backend: str = "casadi"
+    backend: str = "auto"
 
     def __post_init__(self):
         if self.time_step is not None:
@@ -112,8 +115,9 @@ class SimulationSettings:
         if int(self.modes_resolved) != self.modes_resolved or self.modes_resolved < 1:
             raise ValueError(f"simulation.modes_resolved must be a positive integer, got "
                              f"{shown(self.modes_resolved)}")
-        if self.backend not in ("casadi", "compiled"):
-            raise ValueError(f"simulation.backend must be 'casadi' or 'compiled', got {shown(self.backend)}")
+        if self.backend not in ("auto", "casadi", "compiled"):
+            raise ValueError(f"simulation.backend must be 'auto', 'casadi' or 'compiled', got "
+                             f"{shown(self.backend)}")
 
 
 @dataclass(frozen=True, init=False)
@@ -430,7 +434,7 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
         time_step=_take(sim, "simulation", "time_step", None),
         tail=_take(sim, "simulation", "tail", 0.0, kind=float),
         modes_resolved=_take(sim, "simulation", "modes_resolved", 3, kind=int),
-        backend=_take(sim, "simulation", "backend", "casadi"))
+        backend=_take(sim, "simulation", "backend", "auto"))
     _no_leftovers(sim, "simulation")
 
     ident = _section(data, "identification", required=False)

@@ -485,12 +485,16 @@ class CrossingGraph:
         return ca.Function("crossing", [p, X, W, v], list(outputs),
                            ["p", "X", "road", "v"], ["states", "P", "M"])
 
-    def compiled(self):
-        """The chunk as compiled C (:mod:`bwim.model.compiled`), built on first use."""
+    def compiled(self, wait: bool = True):
+        """The chunk as compiled C (:mod:`bwim.model.compiled`), built on first use; with
+        ``wait=False`` the compiler runs in the background (the runner's ``ready`` says when it
+        has finished)."""
         if self._compiled is None:
             from bwim.model.compiled import CompiledCrossing
 
-            self._compiled = CompiledCrossing(self, CHUNK_STEPS)
+            self._compiled = CompiledCrossing(self, CHUNK_STEPS, wait=wait)
+        if wait:
+            self._compiled.function.wait()
         return self._compiled
 
     def run(self, p, X, W, v, progress=None):
@@ -630,7 +634,8 @@ def simulate_crossing(problem: Problem, progress=None) -> dict:
     Returns a dict of arrays at every Newmark step: ``t``, ``axle_positions`` (n_t, n_axles),
     ``axle_forces`` (contact force of each axle [N]; it acts on the bridge while
     0 <= x_i <= L), ``R``, ``Rdot`` (FE nodal), ``Y`` (vehicle DOFs), ``moments`` (n_t, k), plus
-    ``grid``, ``build_time`` (0 when the graph came from the cache) and ``run_time``.
+    ``grid``, ``build_time`` (0 when the graph came from the cache) and ``run_time``, and
+    ``backend``: what ran the crossing ("compiled" or "casadi", :func:`_runner`).
     """
     check_simulable(problem)
     steps = time_grid(problem)
@@ -641,17 +646,61 @@ def simulate_crossing(problem: Problem, progress=None) -> dict:
     cached = _structure(problem, grid) in GRAPH_CACHE
     graph = crossing_graph(problem, grid)
     build_time = 0.0 if cached else graph.build_time
-    runner = graph
-    if problem.simulation.backend == "compiled":
-        fresh = graph._compiled is None
-        runner = graph.compiled()
-        build_time += runner.compile_time if fresh else 0.0
+    t_backend = time.perf_counter()
+    runner, backend = _runner(graph, problem.simulation.backend)
+    build_time += time.perf_counter() - t_backend
     t_run = time.perf_counter()
     states, forces, moments = runner.run(inputs.p, inputs.X, inputs.road, inputs.speed,
                                          progress=progress)
     run_time = time.perf_counter() - t_run
-    return _package(problem, beam, graph, grid, inputs, states, forces, moments,
-                    build_time=build_time, run_time=run_time)
+    out = _package(problem, beam, graph, grid, inputs, states, forces, moments,
+                   build_time=build_time, run_time=run_time)
+    out["backend"] = backend
+    return out
+
+
+class BackendNote(UserWarning):
+    """Why a crossing ran through the MX graph although ``simulation.backend = "auto"``."""
+
+
+def _note_once(note: str) -> None:
+    """A one-line :class:`BackendNote`; Python's default warning filter shows each text once."""
+    import warnings
+
+    warnings.warn(note, BackendNote, stacklevel=1)
+
+
+def _runner(graph: CrossingGraph, backend: str):
+    """What runs the crossing, and its name ("compiled" or "casadi").
+
+    ``"auto"`` (the default) runs the compiled chunk when a C compiler is on PATH: the first
+    crossing of a structure whose library is not yet on disk runs through the MX graph while the
+    library compiles in the background, later ones run compiled.  Without a compiler (or when
+    it failed) the MX graph runs, with a one-line :class:`BackendNote` once a process.  Both give
+    the same numbers to round-off (``tests/test_compiled.py``).
+    """
+    if backend == "casadi":
+        return graph, "casadi"
+    if backend == "compiled":
+        return graph.compiled(), "compiled"
+    from bwim.model.compiled import find_c_compiler
+
+    if graph._compiled is None and find_c_compiler() is None:
+        _note_once("bwim: no C compiler (cc, gcc or clang) on PATH: the crossing runs through the "
+                   "CasADi MX graph, several times slower; install one for the compiled backend")
+        return graph, "casadi"
+    try:
+        runner = graph.compiled(wait=False)
+    except RuntimeError as exc:                    # e.g. no writable cache folder
+        _note_once(f"bwim: the compiled backend is unavailable ({str(exc).splitlines()[0]}): "
+                   f"the crossing runs through the CasADi MX graph")
+        return graph, "casadi"
+    if runner.ready:
+        return runner, "compiled"
+    if runner.error is not None:
+        _note_once(f"bwim: {str(runner.error).splitlines()[0]}: the crossing runs through the "
+                   f"CasADi MX graph")
+    return graph, "casadi"
 
 
 def _package(problem, beam, graph, grid, inputs, states, forces, moments, build_time, run_time):

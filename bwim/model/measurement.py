@@ -26,14 +26,19 @@ def add_noise(moments: np.ndarray, level: float, seed: int) -> np.ndarray:
     return moments + level * moments.std(axis=0)[None, :] * rng.standard_normal(moments.shape)
 
 
-def static_peak_moments(problem: Problem) -> np.ndarray:
+def static_peak_moments(problem: Problem, axle_positions=None) -> np.ndarray:
     """Peak of the static moment at each sensor as the static axle loads cross [N m] (the
-    denominator of the dynamic amplification), from the FE beam's influence lines."""
+    denominator of the dynamic amplification), from the FE beam's influence lines.
+
+    ``axle_positions`` (n_t, n_axles) [m]: the crossing's, if at hand (default: computed from the
+    problem's time grid)."""
     from bwim.influence import beam_values
-    from bwim.model.interaction import axle_positions, crossing_grid
+    from bwim.model.interaction import crossing_grid
+    from bwim.model.interaction import axle_positions as positions_of
 
     beam = beam_for(problem.bridge)
-    xs = axle_positions(problem, crossing_grid(problem, beam))
+    xs = positions_of(problem, crossing_grid(problem, beam)) if axle_positions is None \
+        else np.asarray(axle_positions)
     static = problem.static_axle_loads
     total = sum(static[i] * beam_values(beam, problem.sensor_positions, xs[:, i])
                 for i in range(xs.shape[1]))
@@ -66,5 +71,6 @@ def measure(problem: Problem, crossing: dict) -> Record:
         vehicle_dofs=crossing["Y"][idx],
         info={"time_step": grid.time_step, "substeps": grid.substeps,
               "build_time": crossing["build_time"], "run_time": crossing["run_time"],
-              "static_peak_moments": static_peak_moments(problem)},
+              "backend": crossing.get("backend", "casadi"),
+              "static_peak_moments": static_peak_moments(problem, crossing["axle_positions"])},
     )
