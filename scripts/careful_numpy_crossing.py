@@ -124,16 +124,23 @@ class CarefulCrossing:
         U = np.zeros((n_a, n))          # rows u_i = [V^T H_i; -e_a]
         Wd = np.zeros((n_a, n))         # rows w_i = [V^T dH_i; 0]
         Z = np.empty((n_a, n))          # rows z_i = (k_i + a1 c_i) u_i + c_i v_i w_i
+        Wd_scaled = np.empty((n_a, n))
         A0U = np.empty((n_a, n))        # rows A0^-1 u_i
         S = np.empty((n_a, n_a))
-        pred_m, pred_c, rhs, y, tmp = (np.empty(n) for _ in range(5))
+        pred_m, pred_c, rhs, y, tmp, tmp2 = (np.empty(n) for _ in range(6))
         tmp_v = np.empty(n_v)
-        zy, coef, uc = np.empty(n_a), np.empty(n_a), np.empty(n_a)
+        zy, coef, uc, na1, na2 = (np.empty(n_a) for _ in range(5))
+        tmp_k = np.empty(k)
         kz = kt + a1 * ct
         cvv = ct * v
         for i, a in enumerate(dofs):
             U[i, n_b + a] = -1.0
         A0U[:, n_b:] = U[:, n_b:] @ vehicle_inv.T       # the vehicle part of u_i is constant
+        # Newmark combinations of [u, u', u''] (and u_new) as one product each
+        c_pred_m = np.array([a0, a2, a3])
+        c_pred_c = np.array([a1, a4, a5])
+        c_acc = np.array([-a0, -a2, -a3, a0])           # u'' = a0 (u_new - u) - a2 u' - a3 u''
+        c_vel = np.array([1.0, h * (1 - g_new)])
 
         def couple(step):
             for i in range(n_a):
@@ -159,58 +166,61 @@ class CarefulCrossing:
         ua[n_b:] = np.linalg.solve(mv, fv)
         M[0] = dcorr[0].T @ P[0]
 
+        blocks = states.reshape(n_t, 3, n)
         for step in range(1, n_t):
-            u, ud, ua = states[step - 1, :n], states[step - 1, n:2 * n], states[step - 1, 2 * n:]
-            un, udn, uan = states[step, :n], states[step, n:2 * n], states[step, 2 * n:]
+            prev = blocks[step - 1]                     # rows u, u', u''
+            pair = states[step - 1: step + 1].reshape(6, n)   # u, u', u'', u_new, u'_new, u''_new
+            u = prev[0]
+            un, udn, uan = pair[3], pair[4], pair[5]
             couple(step)
             # predictors and the constant part of the right-hand side
-            np.multiply(u, a0, out=pred_m)
-            pred_m += a2 * ud
-            pred_m += a3 * ua
-            np.multiply(u, a1, out=pred_c)
-            pred_c += a4 * ud
-            pred_c += a5 * ua
-            rhs[:n_b] = pred_m[:n_b]
+            np.dot(c_pred_m, prev, out=pred_m)
+            np.dot(c_pred_c, prev, out=pred_c)
+            np.multiply(two_xi_omega, pred_c[:n_b], out=rhs[:n_b])
+            rhs[:n_b] += pred_m[:n_b]
             np.dot(mv, pred_m[n_b:], out=rhs[n_b:])
-            np.multiply(two_xi_omega, pred_c[:n_b], out=tmp[:n_b])
-            rhs[:n_b] += tmp[:n_b]
             np.dot(cv, pred_c[n_b:], out=tmp_v)
             rhs[n_b:] += tmp_v
             # road forcing, static loads and the tyre damping on the predictor
             np.dot(U, pred_c, out=uc)
-            coef[:] = G[step] + ct * uc
-            rhs += coef @ U
-            rhs[:n_b] += nst @ U[:, :n_b]
-            # Woodbury: (A0 + U^T Z) u = rhs, A0 = diag(bridge) (+) vehicle
-            np.multiply(Z, 0.0, out=Z)
-            Z += kz[:, None] * U
-            Z += cvv[:, None] * Wd
+            np.multiply(ct, uc, out=coef)
+            coef += G[step]
+            np.dot(coef, U, out=tmp)
+            rhs += tmp
+            np.dot(nst, U[:, :n_b], out=tmp[:n_b])
+            rhs[:n_b] += tmp[:n_b]
+            # Woodbury: (A0 + U^T Z) u = rhs, A0 = diag(bridge) (+) vehicle, factorised once
+            np.multiply(U, kz[:, None], out=Z)
+            np.multiply(Wd, cvv[:, None], out=Wd_scaled)
+            Z += Wd_scaled
             np.multiply(U[:, :n_b], bridge_inv, out=A0U[:, :n_b])
             np.multiply(rhs[:n_b], bridge_inv, out=y[:n_b])
             np.dot(vehicle_inv, rhs[n_b:], out=y[n_b:])
             np.dot(Z, A0U.T, out=S)
             S.flat[::n_a + 1] += 1.0
             np.dot(Z, y, out=zy)
-            un[:] = y
-            un -= np.linalg.solve(S, zy) @ A0U
+            np.dot(np.linalg.solve(S, zy), A0U, out=tmp)   # the only allocation: n_a values
+            np.subtract(y, tmp, out=un)
             # Newmark update of acceleration and velocity
-            np.subtract(un, u, out=uan)
-            uan *= a0
-            uan -= a2 * ud
-            uan -= a3 * ua
-            np.multiply(ua, h * (1 - g_new), out=udn)
-            udn += ud
-            udn += (h * g_new) * uan
+            np.dot(c_acc, pair[:4], out=uan)
+            np.dot(c_vel, prev[1:], out=udn)
+            np.multiply(uan, h * g_new, out=tmp2)
+            udn += tmp2
             # axle forces (Eq. 3.47) and moments (Eq. 3.54 plus the local moment)
             Pk = P[step]
             np.dot(U, udn, out=Pk)
             Pk *= -ct
-            Pk -= cvv * (Wd @ un)
-            Pk -= kt * (U @ un)
+            np.dot(Wd, un, out=na1)
+            na1 *= cvv
+            Pk -= na1
+            np.dot(U, un, out=na2)
+            na2 *= kt
+            Pk -= na2
             Pk += nst
             Pk += G[step]
             np.dot(qm, un[:n_b], out=M[step])
-            M[step] += Pk @ dcorr[step]
+            np.dot(Pk, dcorr[step], out=tmp_k)
+            M[step] += tmp_k
         return states, P, M
 
 

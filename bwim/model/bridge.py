@@ -401,7 +401,13 @@ class Beam:
         """
         xs = np.atleast_1d(np.asarray(x, dtype=float))
         terms = self._sensor_elements(positions)
-        return np.stack([self._fixed_end_moment(t, xs, np) for t in terms], axis=-1)
+        out = np.zeros((xs.size, len(terms)))
+        l = self.element_length
+        for j, t in enumerate(terms):
+            # zero outside the sensor's element(s): evaluate only the loads inside them
+            near = np.flatnonzero(np.any([(xs >= e * l) & (xs <= (e + 1) * l) for e, _, _ in t], axis=0))
+            out[near, j] = self._fixed_end_moment(t, xs[near], np)
+        return out
 
     def section_correction_symbolic(self, positions, x):
         """D(x) as a CasADi row (1, k) for a symbolic scalar ``x``."""

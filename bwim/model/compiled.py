@@ -139,7 +139,11 @@ class CompiledFunction:
         if self.library.exists():
             self._load()
         elif wait or not _lock_is_fresh(self._lock):   # else another process compiles it
-            self._start()
+            try:
+                self._start()
+            except RuntimeError:
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise
             if wait:
                 self.wait()
         self.compile_time = time.perf_counter() - t0
@@ -148,6 +152,7 @@ class CompiledFunction:
         """Start the compiler: it writes a file of its own and renames it into place (``mv``:
         atomic within the folder), then removes the lock and the generated source."""
         source, tmp = self._source, self._tmp
+        compiler = c_compiler()                        # before the lock: no compiler, no lock
         partial = self.library.with_name(f"{self.library.name}.{os.getpid()}.{next(_SERIAL)}.tmp")
         try:
             fd = os.open(self._lock, os.O_CREAT | os.O_WRONLY | os.O_TRUNC)
@@ -155,7 +160,7 @@ class CompiledFunction:
         except OSError:
             pass                                       # no lock: the rename keeps it safe anyway
         q = shlex.quote
-        compile_cmd = " ".join(q(a) for a in (c_compiler(), *COMPILER_FLAGS, str(source), "-o",
+        compile_cmd = " ".join(q(a) for a in (compiler, *COMPILER_FLAGS, str(source), "-o",
                                               str(partial), "-lm"))
         self._stderr = partial.with_name(partial.name[:-len(".tmp")] + ".err")
         err = q(str(self._stderr))

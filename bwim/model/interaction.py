@@ -619,9 +619,12 @@ def crossing_inputs(problem: Problem, grid: CrossingGrid) -> CrossingInputs:
         forces = moving_force_values(problem, grid.times - grid.t0)
         p = np.array([problem.bridge.flexural_rigidity, problem.bridge.mass_per_length])
         return CrossingInputs(p, xs.T.copy(), np.vstack([forces.T, np.zeros_like(forces.T)]), v)
-    road = road_profile(problem, float(xs.min()), float(xs.max()))
-    r = road.elevation(xs)
-    rd = v[None, :] * road.slope(xs)
+    if problem.road.profile.lower() == "smooth":    # r = r' = 0: no profile to interpolate
+        r = rd = np.zeros_like(xs)
+    else:
+        road = road_profile(problem, float(xs.min()), float(xs.max()))
+        r = road.elevation(xs)
+        rd = v[None, :] * road.slope(xs)
     veh = _event_vehicle(problem)
     p = np.concatenate([[problem.bridge.flexural_rigidity, problem.bridge.mass_per_length],
                         veh.parameter_values])

@@ -48,7 +48,7 @@ def static_peak_moments(problem: Problem, axle_positions=None) -> np.ndarray:
 def measure(problem: Problem, crossing: dict) -> Record:
     """Turn a crossing (from :func:`bwim.model.interaction.simulate_crossing`) into a :class:`Record`."""
     grid = crossing["grid"]
-    idx = np.arange(0, grid.n_steps + 1, grid.substeps)
+    idx = slice(0, grid.n_steps + 1, grid.substeps)   # views of the crossing's arrays, no copies
     moments = crossing["moments"][idx]
     meas = problem.measurement
     with np.errstate(over="ignore"):                # an overflow is refused just below
