@@ -1,35 +1,31 @@
 #!/usr/bin/env python
-"""Benchmark of the forward crossing: the CasADi graph of bwim.model.interaction against NumPy.
+"""Benchmark of the forward path: ``bwim.simulate`` end to end against a careful NumPy loop.
 
 Times the reference crossing (problems/reference.toml: 1713 Newmark steps of 1 ms, 60 bridge
-DOFs + the 4-DOF half-car) with graph building (and compiling) reported apart from running,
-median of ``--repeats`` runs, against the dense nodal NumPy implementation
-(bwim.model.interaction_numpy, end to end) in the same process:
+DOFs + the 4-DOF half-car), medians of ``--repeats`` runs interleaved (one run of every variant,
+then the next), against the baseline run in the same process:
 
-* the MX graph as built (``CrossingGraph.run``, chunks of ``bwim.model.interaction.CHUNK_STEPS``) and
-  the same step in other chunk sizes;
-* bwim's compiled backend (bwim.model.compiled: the chunk generated as C, compiled once into
-  ``$BWIM_CACHE``, called through ctypes): ``graph.compiled().run``, and end to end through
-  ``simulate_crossing`` with ``simulation.backend = "compiled"`` next to the default backend.
-  Its compile time is measured first with an empty temporary ``BWIM_CACHE`` (code generation +
-  the C compiler), then again on a fresh graph with the library in the cache;
-* the same generated C loaded with ``casadi.external`` instead of ctypes, so the NumPy <-> CasADi
-  conversion of every input and output value (which the compiled backend avoids) shows apart.
+* **baseline**: ``scripts/careful_numpy_crossing.py``, the same model and time integration as
+  bwim (modal bridge with every mode, Woodbury for the moving axles, shapes and road forcing
+  computed for every step before the loop, no allocation in the loop), set-up included; it
+  agrees with bwim's crossing to round-off (deviation column; held to 1e-10 by
+  tests/test_careful_numpy_crossing.py);
+* ``bwim.simulate(problem)`` end to end (crossing, packaging, measurement: the Record) with the
+  default backend ("auto": compiled once the library is built) and with ``backend = "casadi"``
+  (the MX graph);
+* the integration alone, compiled and MX (``CrossingGraph.compiled().run``, ``CrossingGraph.run``);
+* bwim's dense nodal NumPy implementation (bwim.model.interaction_numpy: coupled matrices
+  assembled and solved densely every step), the baseline of earlier versions of this script.
 
-No SX variants any more: the element gather of V^T H (an index computed from x) has no SX form,
-so the step does not ``expand()`` even with ``ca.solve(.., "symbolicqr")``; measured before on
-the dense coupling, SX expand was ~3x slower than MX and SX JIT ~MX speed after a ~50 s gcc
-compile.
+Cold first calls are measured in fresh interpreters (``sys.executable``; every in-process cache
+empty, imports timed apart) with ``BWIM_CACHE`` an empty temporary folder (the compiled library
+absent: the first call runs the MX graph while the library compiles in the background), then
+with the library that run left there (present), and with ``backend = "casadi"``.
 
 BLAS runs single-threaded unless OPENBLAS_NUM_THREADS / OMP_NUM_THREADS / MKL_NUM_THREADS are
-set: on these small matrices threads cost more than they give, far more on a loaded machine
-(at load 5 on 2 CPUs: NumPy crossing 1.39 s threaded, 0.96 s single; simulate_crossing 193 ms
-against 63 ms), and CasADi's own products are single-threaded.
-
-Every run is interleaved with the others (one repeat of every variant, then the next repeat), so
-that load from other processes affects all variants alike.  The last column is the largest
-deviation from the MX result as built, over states, axle forces and moments (P and M only where
-marked), each relative to its largest absolute value.
+set: on these small matrices threads cost more than they give, most of all on a loaded machine.
+The machine's load average is printed before and after the runs: the ratios, measured in one
+run, are what to compare between machines or loads.
 
 Usage:  python scripts/benchmark_forward.py [--repeats 7] [--problem problems/reference.toml]
 """
@@ -43,13 +39,12 @@ if __name__ == "__main__":          # before NumPy is imported, or it has no eff
         os.environ.setdefault(_name, "1")
 
 import argparse
-import atexit
-import contextlib
-import copy
 import dataclasses
+import json
 from pathlib import Path
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -57,163 +52,112 @@ import time
 import casadi as ca
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import bwim  # noqa: E402
+import careful_numpy_crossing as careful  # noqa: E402
+from bwim.model import interaction  # noqa: E402
+from bwim.model.compiled import find_c_compiler  # noqa: E402
+from bwim.model.interaction_numpy import simulate_crossing_numpy  # noqa: E402
+
+WARM_LIMIT_S = 0.010
+RATIO_LIMIT = 20.0
+COLD_LIMIT_S = 1.5
+
+COLD_CHILD = r"""
+import json, sys, time
+t0 = time.perf_counter()
 import bwim
 from bwim.model import interaction
-from bwim.model.bridge import Beam
-from bwim.model.compiled import CompiledCrossing, CompiledFunction, c_compiler
-from bwim.model.interaction_numpy import simulate_crossing_numpy
-
-ROOT = Path(__file__).resolve().parents[1]
-BUILD_DIR = Path(tempfile.mkdtemp(prefix="bwim_benchmark_"))
-atexit.register(shutil.rmtree, BUILD_DIR, True)
-
-
-# ----------------------------------------------------------------------------- set-up
-class Setup:
-    def __init__(self, problem_path):
-        self.problem = bwim.load_problem(problem_path)
-        self.compiled_problem = dataclasses.replace(self.problem, simulation=dataclasses.replace(
-            self.problem.simulation, backend="compiled"))
-        self.beam = Beam(self.problem.bridge)
-        self.grid = interaction.crossing_grid(self.problem, self.beam)
-        self.inputs = interaction.crossing_inputs(self.problem, self.grid)
-        self.n_steps = self.grid.n_steps
-
-    def build_graph(self):
-        """A fresh build of the crossing graph (bwim's graph cache emptied first)."""
-        interaction.GRAPH_CACHE.clear()
-        t = time.perf_counter()
-        graph = interaction.crossing_graph(self.problem, self.grid)
-        return graph, time.perf_counter() - t
-
-    def run(self, graph):
-        inp = self.inputs
-        return graph.run(inp.p, inp.X, inp.road, inp.speed)
+t1 = time.perf_counter()
+problem = bwim.load_problem(sys.argv[1])
+if sys.argv[2] != "auto":
+    import dataclasses
+    problem = dataclasses.replace(problem, simulation=dataclasses.replace(problem.simulation,
+                                                                          backend=sys.argv[2]))
+t2 = time.perf_counter()
+record = bwim.simulate(problem)
+t3 = time.perf_counter()
+out = {"import_s": t1 - t0, "first_call_s": t3 - t2, "backend": record.info["backend"]}
+if sys.argv[2] == "auto":
+    graph = interaction.crossing_graph(problem, interaction.crossing_grid(
+        problem, interaction.beam_for(problem.bridge)))
+    graph.compiled().function.wait()
+    out["library_ready_s"] = time.perf_counter() - t2
+    t4 = time.perf_counter()
+    second = bwim.simulate(problem)
+    out["second_call_s"] = time.perf_counter() - t4
+    out["second_backend"] = second.info["backend"]
+print(json.dumps(out))
+"""
 
 
-def with_chunk(graph, chunk):
-    """A copy of ``graph`` that runs its crossing through another chunk Function (``run`` and
-    the compiled runner read ``chunk``; ``crossing_function``, cached by structure, is not used)."""
-    other = copy.copy(graph)
-    other.chunk = chunk
-    other._compiled = None
-    return other
+def cold_call(problem_path: str, cache: Path, backend: str = "auto") -> dict:
+    """The first ``bwim.simulate`` in a fresh interpreter with ``BWIM_CACHE=cache``."""
+    env = dict(os.environ, BWIM_CACHE=str(cache))
+    proc = subprocess.run([sys.executable, "-c", COLD_CHILD, problem_path, backend], env=env,
+                          capture_output=True, text=True, cwd=ROOT, timeout=600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"cold run failed: {proc.stderr.strip()[-800:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-@contextlib.contextmanager
-def chunk_steps(n):
-    """``interaction.CHUNK_STEPS`` set to ``n`` (``CrossingGraph.run`` reads it at call time)."""
-    saved = interaction.CHUNK_STEPS
-    interaction.CHUNK_STEPS = n
-    try:
-        yield
-    finally:
-        interaction.CHUNK_STEPS = saved
-
-
-# ----------------------------------------------------------------------------- variants
 class Variant:
-    def __init__(self, name, run, build_time, note=""):
-        self.name, self.run, self.build_time, self.note = name, run, build_time, note
+    def __init__(self, name, run, outputs):
+        self.name, self.run, self.outputs = name, run, outputs
         self.times = []
         self.result = None
 
 
-def make_variants(setup: Setup, args):
-    problem, n_full = setup.problem, setup.n_steps
-    default_chunk = interaction.CHUNK_STEPS
-    out, skipped = [], []
-
-    def add(name, factory):
-        try:
-            out.append(factory())
-        except Exception as exc:       # a variant that cannot be built is reported, not fatal
-            skipped.append((name, f"{type(exc).__name__}: {str(exc).splitlines()[0][:120]}"))
-
-    out.append(Variant("numpy (dense nodal), end to end",
-                       lambda: simulate_crossing_numpy(problem), 0.0))
-
-    # MX as built; its build time is the median of several fresh builds
-    builds = [setup.build_graph()[1] for _ in range(max(5, args.repeats))]
-    mx_build = statistics.median(builds)
-
-    # the compiled backend through simulate_crossing: first with an empty BWIM_CACHE, then on a
-    # fresh graph with the library in the cache (code generation and a cache hit only)
-    os.environ["BWIM_CACHE"] = str(BUILD_DIR / "cache")
-    interaction.GRAPH_CACHE.clear()
-    t = time.perf_counter()
-    interaction.simulate_crossing(setup.compiled_problem)
-    first_call = time.perf_counter() - t
-    compile_first = interaction.crossing_graph(problem, setup.grid).compiled().compile_time
-    interaction.GRAPH_CACHE.clear()
-    interaction.simulate_crossing(setup.compiled_problem)
-    graph = interaction.crossing_graph(problem, setup.grid)   # cached: the variants below share it
-    compiled = graph.compiled()
-    compile_cached = compiled.compile_time
-    setup.compile_first, setup.first_call = compile_first, first_call
-
-    out.append(Variant(f"mx as built (chunk {default_chunk})", lambda: setup.run(graph), mx_build))
-    for n in (50, n_full):
-        def mx_chunk(n=n):
-            t = time.perf_counter()
-            other = with_chunk(graph, graph.step.mapaccum(f"chunk_{n}", n))
-            tb = mx_build + time.perf_counter() - t
-
-            def run():
-                with chunk_steps(n):
-                    return setup.run(other)
-            return Variant(f"mx chunk {n}", run, tb)
-        add(f"mx chunk {n}", mx_chunk)
-
-    out.append(Variant(f"compiled backend (chunk {default_chunk})", lambda: setup.run(compiled),
-                       mx_build + compile_first,
-                       f"compile {compile_first:.2f} s with an empty BWIM_CACHE, "
-                       f"{compile_cached:.2f} s from the cache; first simulate_crossing "
-                       f"{first_call:.2f} s"))
-
-    def compiled_full():
-        t = time.perf_counter()
-        other = with_chunk(graph, graph.step.mapaccum(f"chunk_{n_full}", n_full))
-        runner = CompiledCrossing(other, n_full)
-        return Variant(f"compiled backend (chunk {n_full})", lambda: setup.run(runner),
-                       mx_build + time.perf_counter() - t)
-    add(f"compiled chunk {n_full}", compiled_full)
-
-    out.append(Variant("simulate_crossing, backend casadi",
-                       lambda: interaction.simulate_crossing(problem), mx_build))
-    out.append(Variant("simulate_crossing, backend compiled",
-                       lambda: interaction.simulate_crossing(setup.compiled_problem),
-                       mx_build + compile_first))
-
-    def external():
-        function = CompiledFunction(graph.chunk)       # generated and compiled into BWIM_CACHE
-        lib, = Path(os.environ["BWIM_CACHE"]).glob(f"{graph.chunk.name()}_*.so")
-        other = with_chunk(graph, ca.external(graph.chunk.name(), str(lib)))
-        return Variant(f"same C through casadi.external (chunk {default_chunk})",
-                       lambda: setup.run(other), mx_build + function.compile_time)
-    add("casadi.external", external)
-
-    return out, skipped
+def with_backend(problem, backend):
+    return dataclasses.replace(problem, simulation=dataclasses.replace(problem.simulation,
+                                                                       backend=backend))
 
 
-def outputs(result):
-    """(states or None, P, M) with one column a step, from a run or a simulate_* dict."""
-    if isinstance(result, dict):
-        return None, result["axle_forces"].T, result["moments"].T
-    return tuple(np.asarray(r) for r in result)
+def make_variants(problem):
+    beam = interaction.beam_for(problem.bridge)
+    grid = interaction.crossing_grid(problem, beam)
+    inputs = interaction.crossing_inputs(problem, grid)
+    graph = interaction.crossing_graph(problem, grid)
+    compiled = graph.compiled() if find_c_compiler() else None       # waits for the library
+    casadi_problem = with_backend(problem, "casadi")
+
+    def record_outputs(record):
+        return record.axle_forces, record.moments
+
+    def run_outputs(result):
+        return result[1].T, result[2].T
+
+    out = [Variant("careful NumPy loop (baseline), end to end", lambda: careful.simulate(problem),
+                   lambda r: (r[1], r[2])),
+           Variant("bwim.simulate, default backend", lambda: bwim.simulate(problem), record_outputs),
+           Variant("bwim.simulate, backend casadi (MX graph)", lambda: bwim.simulate(casadi_problem),
+                   record_outputs)]
+    if compiled is not None:
+        out.append(Variant("integration only: compiled chunk",
+                           lambda: compiled.run(inputs.p, inputs.X, inputs.road, inputs.speed),
+                           run_outputs))
+    out += [Variant("integration only: MX graph",
+                    lambda: graph.run(inputs.p, inputs.X, inputs.road, inputs.speed), run_outputs),
+            Variant("bwim dense nodal NumPy (interaction_numpy)",
+                    lambda: simulate_crossing_numpy(problem), lambda r: (r["axle_forces"], r["moments"]))]
+    return out, grid
 
 
-def deviation(result, reference) -> tuple[float, bool]:
-    """Largest deviation over states, P and M, each relative to its largest |value|; and
-    whether the states were compared."""
-    pairs = [(a, b) for a, b in zip(outputs(result), outputs(reference)) if a is not None]
-    return (max(float(np.abs(a - b).max() / np.abs(b).max()) for a, b in pairs),
-            len(pairs) == 3)
+def deviation(outputs, reference) -> float:
+    """Largest deviation of axle forces and moments, each relative to its largest |value|."""
+    return max(float(np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(np.asarray(b)).max())
+               for a, b in zip(outputs, reference))
 
 
 def blas_threads() -> str:
     return ", ".join(f"{n}={os.environ[n]}" for n in BLAS_THREAD_VARIABLES if n in os.environ) \
         or "library default"
+
+
+def load() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def main(argv=None) -> int:
@@ -222,51 +166,75 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=7, help="runs per variant (>= 5)")
     args = parser.parse_args(argv)
     args.repeats = max(5, args.repeats)
+    problem = bwim.load_problem(args.problem)
+    path = Path(args.problem).resolve()      # printed relative: the README carries this line
+    shown = path.relative_to(ROOT) if path.is_relative_to(ROOT) else Path(args.problem)
+    cc = find_c_compiler()
+    beam = interaction.beam_for(problem.bridge)
+    n_steps = interaction.crossing_grid(problem, beam).n_steps
+    print(f"problem {shown}: {n_steps} steps, {beam.n_dof} bridge DOFs, {problem.n_axles} axles; "
+          f"casadi {ca.__version__}, numpy {np.__version__}, C compiler "
+          f"{Path(cc).name if cc else None}; BLAS threads {blas_threads()}; {os.cpu_count()} CPUs; "
+          f"load average {load()}", flush=True)
 
-    setup = Setup(args.problem)
+    # ---- cold: fresh interpreters, every in-process cache empty
+    cache = Path(tempfile.mkdtemp(prefix="bwim_benchmark_cache_"))
     try:
-        cc = c_compiler()
-    except RuntimeError:
-        cc = None
-    problem = Path(args.problem).resolve()      # printed relative: the README carries this line
-    shown = problem.relative_to(ROOT) if problem.is_relative_to(ROOT) else Path(args.problem)
-    print(f"problem {shown}: {setup.n_steps} steps of {setup.grid.time_step * 1e3:g} ms, "
-          f"{setup.beam.n_dof} bridge DOFs, {setup.problem.n_axles} axles; casadi {ca.__version__}, "
-          f"C compiler {Path(cc).name if cc else None}; BLAS threads {blas_threads()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}",
-          flush=True)
-    variants, skipped = make_variants(setup, args)
-    for v in variants:                        # warm-up (first-call allocations) and results
-        v.result = v.run()
+        absent = cold_call(str(path), cache)
+        present = cold_call(str(path), cache)
+        mx = cold_call(str(path), cache, "casadi")
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+
+    # ---- warm: interleaved repeats in this process
+    variants, grid = make_variants(problem)
+    for v in variants:                        # warm-up (graphs, first-call allocations), results
+        v.result = v.outputs(v.run())
     for _ in range(args.repeats):
         for v in variants:
             t = time.perf_counter()
             v.run()
             v.times.append(time.perf_counter() - t)
-
-    numpy_v, mx_v = variants[0], variants[1]
-    compiled_v = next(v for v in variants if v.name.startswith("compiled backend"))
-    t_np, t_mx, t_c = (statistics.median(v.times) for v in (numpy_v, mx_v, compiled_v))
-    print(f"\nmedian of {args.repeats} runs (interleaved); NumPy/variant > 1 means faster than NumPy\n")
-    head = (f"{'variant':<50} {'build+compile [s]':>17} {'run [ms]':>9} {'us/step':>8} "
-            f"{'NumPy/variant':>13} {'MX/variant':>10} {'max dev vs MX':>13}")
+    base = variants[0]
+    t_base = statistics.median(base.times)
+    print(f"\nwarm: median of {args.repeats} runs (interleaved); baseline/variant > 1 means faster "
+          f"than the careful NumPy loop\n")
+    head = (f"{'variant':<46} {'median [ms]':>11} {'us/step':>8} {'baseline/variant':>16} "
+            f"{'max dev vs baseline':>19}")
     print(head)
     print("-" * len(head))
     for v in variants:
         t = statistics.median(v.times)
-        dev, all_outputs = deviation(v.result, mx_v.result)
-        dev_s = f"{dev:.1e}" + ("" if all_outputs else " (P,M)")
-        print(f"{v.name:<50} {v.build_time:>17.3f} {t * 1e3:>9.1f} {t / setup.n_steps * 1e6:>8.1f} "
-              f"{t_np / t:>13.1f} {t_mx / t:>10.2f} {dev_s:>13}")
-        if v.note:
-            print(f"    ({v.note})")
-    for name, why in skipped:
-        print(f"{name:<50} skipped: {why}")
-    print(f"\nload average after the runs: {' '.join(f'{x:.2f}' for x in os.getloadavg())} "
-          f"({os.cpu_count()} CPUs)")
-    print(f"\nreference crossing: build {mx_v.build_time:.3f} s, run {t_mx * 1e3:.1f} ms (CasADi MX) "
-          f"vs NumPy {t_np * 1e3:.1f} ms: NumPy/CasADi = {t_np / t_mx:.1f}; compiled backend: "
-          f"compile {setup.compile_first:.2f} s, run {t_c * 1e3:.1f} ms: NumPy/compiled = "
-          f"{t_np / t_c:.1f}")
+        print(f"{v.name:<46} {t * 1e3:>11.2f} {t / grid.n_steps * 1e6:>8.2f} {t_base / t:>16.1f} "
+              f"{deviation(v.result, base.result):>19.1e}")
+    default = variants[1]
+    t_default = statistics.median(default.times)
+    print(f"\nload average after the runs: {load()}")
+
+    print("\ncold first call of bwim.simulate in a fresh interpreter (in-process caches empty; "
+          "import of bwim apart):")
+    print(f"  default backend, library absent (empty BWIM_CACHE): {absent['first_call_s']:.3f} s "
+          f"({absent['backend']}; import {absent['import_s']:.2f} s); the library was ready "
+          f"{absent['library_ready_s']:.2f} s after the call began, the next call "
+          f"{absent['second_call_s'] * 1e3:.1f} ms ({absent['second_backend']})")
+    print(f"  default backend, library present:                   {present['first_call_s']:.3f} s "
+          f"({present['backend']}; import {present['import_s']:.2f} s)")
+    print(f"  backend casadi:                                     {mx['first_call_s']:.3f} s "
+          f"({mx['backend']})")
+
+    cold = max(absent["first_call_s"], present["first_call_s"])
+    ratio = t_base / t_default
+
+    def verdict(ok):
+        return "met" if ok else "NOT met"
+
+    print(f"\nacceptance (issue 15), load average {load()}:")
+    print(f"  warm bwim.simulate {t_default * 1e3:.2f} ms <= {WARM_LIMIT_S * 1e3:.0f} ms: "
+          f"{verdict(t_default <= WARM_LIMIT_S)}")
+    print(f"  careful NumPy loop / bwim.simulate = {t_base * 1e3:.1f} / {t_default * 1e3:.2f} = "
+          f"{ratio:.1f} >= {RATIO_LIMIT:.0f}: {verdict(ratio >= RATIO_LIMIT)}")
+    print(f"  cold first call {cold:.3f} s (the slower of library absent / present) <= "
+          f"{COLD_LIMIT_S} s: {verdict(cold <= COLD_LIMIT_S)}")
     return 0
 
 
