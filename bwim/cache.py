@@ -147,6 +147,7 @@ def _load_package_caches() -> None:
     import bwim.influence  # noqa: F401
     import bwim.model.bridge  # noqa: F401
     import bwim.model.interaction  # noqa: F401
+    import bwim.model.measurement  # noqa: F401
     import bwim.model.statespace  # noqa: F401
 
 

@@ -150,38 +150,10 @@ def beam_values(beam, sensor_positions, x) -> np.ndarray:
     nodal displacements, so the sum is the exact Euler-Bernoulli moment.  One linear solve with
     ``k`` right-hand sides, then one matrix product over every position.  Returns (n_x, k) [m].
     """
-    from bwim.model.bridge import element_shapes
-
     x = np.atleast_1d(np.asarray(x, dtype=float))
-    g = _static_moment_rows(beam, sensor_positions)        # K^-1 Q^T by element DOF
-    # H(x) is nonzero on the four DOFs of the element under x only (Eq. 3.37): gather those
-    l_e = beam.element_length
-    e = np.clip(np.floor(x / l_e), 0, beam.elements - 1).astype(np.intp)
-    shape, _ = element_shapes(x / l_e - e, l_e)
-    on = (x >= 0) & (x <= beam.span)
-    rows = g[e]                                            # (n_x, 4, k)
-    total = sum(shape[j][:, None] * rows[:, j] for j in range(4)) * on[:, None]
-    return total + beam.section_correction(sensor_positions, x)
-
-
-STATIC_ROWS_CACHE = StructureCache("static_moment_rows", maxsize=64)
-"""``K_b^-1 Q^T`` of a beam and its sensors, by element (:func:`beam_values`): what the static
-moments need that does not depend on where the loads are."""
-
-
-def _static_moment_rows(beam, sensor_positions) -> np.ndarray:
-    """``K_b^-1 Q^T`` (the static sagging moment at the sensors per unit nodal load) arranged by
-    element, shape (elements, 4, k): entry ``[e, j]`` is the row of element ``e``'s DOF ``j``
-    (zero for a constrained DOF)."""
-    def build():
-        q = beam.moment_rows(sensor_positions)             # (k, n_dof)
-        g = beam.static_displacements(q.T)                 # K^-1 Q^T, (n_dof, k); K symmetric
-        full = np.zeros((2 * (beam.elements + 1), g.shape[1]))
-        full[beam.free_dofs] = g
-        return np.stack([full[2 * e: 2 * e + 4] for e in range(beam.elements)])
-
-    return STATIC_ROWS_CACHE.get_or_build((beam.params, tuple(np.atleast_1d(sensor_positions).tolist())),
-                                          build)
+    q = beam.moment_rows(sensor_positions)                 # (k, n_dof)
+    g = beam.static_displacements(q.T)                     # K^-1 Q^T, (n_dof, k); K symmetric
+    return beam.load_vector(x) @ g + beam.section_correction(sensor_positions, x)
 
 
 def from_beam(beam, sensor_positions, positions=None, points_per_element: int = 8) -> InfluenceLines:

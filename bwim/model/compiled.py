@@ -4,12 +4,12 @@ The default backend (``[simulation] backend = "auto"``) when a C compiler is on 
 asks for it explicitly, ``"casadi"`` for the MX graph alone.  The chunk Function of
 :class:`bwim.model.interaction.CrossingGraph` (``CHUNK_STEPS`` Newmark steps) is generated as C
 by ``casadi.CodeGenerator``, compiled once per structure with ``cc -O3`` into a shared library
-kept in a cache folder (named by a hash of the generated code and the flags, so a rebuild of the
-same structure, in this process or a later one, costs no compilation), and called through ctypes
+kept in a cache folder (named by a hash of the generated code, the flags and the CPU, so a rebuild
+of the same structure, in this process or a later one, costs no compilation), and called through ctypes
 directly on NumPy buffers.  The ctypes call avoids the conversion of every input and output
 value between NumPy and CasADi that dominates a CasADi ``Function`` call of this size;
-``scripts/benchmark_forward.py`` measures both.  Results equal the MX graph's to round-off
-(``-ffp-contract=off``: no fused multiply-add the MX virtual machine would not do either).
+``scripts/benchmark_forward.py`` measures both.  Results equal the MX graph's
+(:data:`COMPILER_FLAGS`).
 
 On-disk cache
 -------------
@@ -44,7 +44,11 @@ import time
 import casadi as ca
 import numpy as np
 
-COMPILER_FLAGS = ("-O3", "-ffp-contract=off", "-fPIC", "-shared")
+COMPILER_FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fPIC", "-shared")
+"""``-march=native``: the machine's vector instructions (the library's name includes the CPU's, so
+a cache folder shared by other machines gets one library per CPU); ``-ffp-contract=off``: no fused
+multiply-add, so the compiled chunk does exactly the MX graph's floating-point operations and
+their records are equal, not only close (no reassociation either: no ``-ffast-math``)."""
 STALE_LOCK_S = 300.0
 """A compile lock older than this [s] is taken for one left by a process that died."""
 _SERIAL = itertools.count()
@@ -94,6 +98,24 @@ def _with_constant_columns(chunk: ca.Function, n_steps: int) -> ca.Function:
                        chunk(s, X, W, ca.repmat(c, 1, n_steps), ca.repmat(v, 1, n_steps)))
 
 
+def cpu_identity() -> str:
+    """The machine and CPU the library is compiled for (``-march=native``): the architecture and,
+    on Linux, the first processor's model name and instruction-set flags."""
+    import platform
+
+    parts = [platform.machine(), platform.processor()]
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key = line.split(":", 1)[0].strip()
+            if key in ("model name", "flags", "Features", "CPU part"):
+                parts.append(line)
+            elif not line.strip() and len(parts) > 2:
+                break                                  # the first processor is enough
+    except OSError:
+        pass
+    return "\n".join(parts)
+
+
 def _lock_is_fresh(lock: Path) -> bool:
     try:
         return time.time() - lock.stat().st_mtime < STALE_LOCK_S
@@ -132,7 +154,8 @@ class CompiledFunction:
         cg.add(fun)
         cg.generate(str(tmp) + "/")
         source = tmp / f"{self.name}.c"
-        digest = hashlib.sha256(source.read_bytes() + " ".join(COMPILER_FLAGS).encode()).hexdigest()[:16]
+        key = "\n".join([" ".join(COMPILER_FLAGS), cpu_identity()]).encode()
+        digest = hashlib.sha256(source.read_bytes() + key).hexdigest()[:16]
         self.library = folder / f"{self.name}_{digest}.so"
         self._lock = self.library.with_name(self.library.name + ".lock")
         self._source, self._tmp = source, tmp

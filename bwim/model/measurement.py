@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from bwim.model.bridge import beam_for
+from bwim.cache import StructureCache
+from bwim.model.bridge import beam_for, element_shapes
 from bwim.problem import Problem
 from bwim.record import Record
 
@@ -26,21 +27,57 @@ def add_noise(moments: np.ndarray, level: float, seed: int) -> np.ndarray:
     return moments + level * moments.std(axis=0)[None, :] * rng.standard_normal(moments.shape)
 
 
+STATIC_ROWS_CACHE = StructureCache("static_moment_rows", maxsize=64)
+"""``K_b^-1 Q^T`` of a beam and its sensors by element (:func:`static_moments`): the part of the
+static moments that does not depend on where the loads are."""
+
+
+def _static_rows(beam, sensor_positions) -> np.ndarray:
+    """``K_b^-1 Q^T`` (the static sagging moment at the sensors per unit nodal load, Eq. 3.54)
+    arranged by element, shape (elements, 4, k): entry ``[e, j]`` is the row of element ``e``'s
+    DOF ``j`` (zero for a constrained DOF)."""
+    def build():
+        q = beam.moment_rows(sensor_positions)             # (k, n_dof)
+        g = beam.static_displacements(q.T)                 # K^-1 Q^T, (n_dof, k); K symmetric
+        full = np.zeros((2 * (beam.elements + 1), g.shape[1]))
+        full[beam.free_dofs] = g
+        return np.stack([full[2 * e: 2 * e + 4] for e in range(beam.elements)])
+
+    key = (beam.params, tuple(np.atleast_1d(sensor_positions).tolist()))
+    return STATIC_ROWS_CACHE.get_or_build(key, build)
+
+
+def static_moments(beam, sensor_positions, x) -> np.ndarray:
+    """Static sagging moment at the sensors per unit load at each ``x`` [m], (n_x, k): the values
+    of :func:`bwim.influence.beam_values` (``Q K_b^-1 H(x) + D(x)``), with ``H(x)`` read on the
+    four DOFs of the element under ``x`` (Eq. 3.37) instead of every DOF, and ``K_b^-1 Q^T``
+    cached per beam and sensors."""
+    x = np.atleast_1d(np.asarray(x, dtype=float))
+    rows = _static_rows(beam, sensor_positions)
+    l_e = beam.element_length
+    e = np.clip(np.floor(x / l_e), 0, beam.elements - 1).astype(np.intp)
+    shape, _ = element_shapes(x / l_e - e, l_e)                    # Eq. 3.17
+    on = (x >= 0) & (x <= beam.span)
+    picked = rows[e]                                               # (n_x, 4, k)
+    total = sum(shape[j][:, None] * picked[:, j] for j in range(4)) * on[:, None]
+    return total + beam.section_correction(sensor_positions, x)
+
+
 def static_peak_moments(problem: Problem, axle_positions=None) -> np.ndarray:
     """Peak of the static moment at each sensor as the static axle loads cross [N m] (the
-    denominator of the dynamic amplification), from the FE beam's influence lines.
+    denominator of the dynamic amplification), from the FE beam's influence lines
+    (:func:`static_moments`).
 
     ``axle_positions`` (n_t, n_axles) [m]: the crossing's, if at hand (default: computed from the
     problem's time grid)."""
-    from bwim.influence import beam_values
-    from bwim.model.interaction import crossing_grid
     from bwim.model.interaction import axle_positions as positions_of
+    from bwim.model.interaction import crossing_grid
 
     beam = beam_for(problem.bridge)
     xs = positions_of(problem, crossing_grid(problem, beam)) if axle_positions is None \
         else np.asarray(axle_positions)
     static = problem.static_axle_loads
-    total = sum(static[i] * beam_values(beam, problem.sensor_positions, xs[:, i])
+    total = sum(static[i] * static_moments(beam, problem.sensor_positions, xs[:, i])
                 for i in range(xs.shape[1]))
     return total.max(axis=0)
 
