@@ -17,6 +17,7 @@ measured.  Times depend on the machine: the block records the date, the CPU coun
 
 Run:  python scripts/readme_tables.py [--study problems/study_grid.toml] [--out out/readme]
           [--quick]
+      python scripts/readme_tables.py --only benchmark_forward.py   # one speed table alone
 """
 from __future__ import annotations
 
@@ -37,8 +38,8 @@ SPEED_SCRIPTS = [
      ["--repeats", "20"], ["--repeats", "5"]),
     ("Method II: DP and DP+USC against the dense solve (reference, ISO-A, 20 m/s, 200 Hz)",
      "benchmark_dp.py", ["--repeat", "5"], ["--repeat", "2", "--no-dense"]),
-    ("Forward model: the coupled crossing (reference problem)", "benchmark_forward.py",
-     ["--repeats", "7"], ["--repeats", "5"]),
+    ("Forward model: bwim.simulate against a careful NumPy loop (reference problem)",
+     "benchmark_forward.py", ["--repeats", "7"], ["--repeats", "5"]),
 ]
 
 
@@ -52,6 +53,33 @@ def replace_between_markers(text: str, block: str) -> str:
     if START in text or END in text:
         raise ValueError(f"README.md has only one of the markers {START} / {END}")
     return text.rstrip() + f"\n\n{START}\n{block.strip()}\n{END}\n"
+
+
+def speed_section(title: str, name: str, args: list[str]) -> str:
+    """One speed table: its title line, the command, and the script's output as printed."""
+    return "\n".join([f"**{title}** (`python scripts/{name} {' '.join(args)}`):", "",
+                      "```text", script_output(name, args), "```"])
+
+
+def replace_speed_section(text: str, name: str, section: str) -> str:
+    """``text`` with the speed table of ``scripts/<name>`` (from its title line to the end of its
+    code block, inside the markers) replaced by ``section``; nothing else changes.  A ValueError
+    if the README has no such table."""
+    if START not in text or END not in text:
+        raise ValueError(f"README.md lacks the markers {START} / {END}")
+    head, rest = text.split(START, 1)
+    block, tail = rest.split(END, 1)
+    lines = block.split("\n")
+    starts = [i for i, line in enumerate(lines)
+              if line.startswith("**") and f"(`python scripts/{name} " in line]
+    if len(starts) != 1:
+        raise ValueError(f"README.md has {len(starts)} speed tables of scripts/{name}, needs one")
+    i = starts[0]
+    fence = [j for j in range(i + 1, len(lines)) if lines[j].startswith("```")]
+    if len(fence) < 2:
+        raise ValueError(f"README.md: the table of scripts/{name} has no closed code block")
+    lines[i:fence[1] + 1] = section.split("\n")
+    return f"{head}{START}{chr(10).join(lines)}{END}{tail}"
 
 
 def accuracy_table(study_file: Path, out: Path) -> str:
@@ -124,8 +152,7 @@ def build_block(study_file: Path, out: Path, quick: bool) -> str:
              f"{' --quick' if quick else ''}`; regenerate with it, do not edit by hand.")
     parts = ["### Measured accuracy", "", stamp, "", accuracy_table(study_file, out), "", "### Measured speed", ""]
     for title, name, args, quick_args in SPEED_SCRIPTS:
-        parts += [f"**{title}** (`python scripts/{name} {' '.join(quick_args if quick else args)}`):", "",
-                  "```text", script_output(name, quick_args if quick else args), "```", ""]
+        parts += [speed_section(title, name, quick_args if quick else args), ""]
     return "\n".join(parts)
 
 
@@ -134,7 +161,18 @@ def main(argv=None) -> int:
     ap.add_argument("--study", default=str(ROOT / "problems" / "study_grid.toml"))
     ap.add_argument("--out", default=str(ROOT / "out" / "readme"))
     ap.add_argument("--quick", action="store_true", help="fewer repeats (for a look, not the README)")
+    ap.add_argument("--only", metavar="SCRIPT",
+                    help="rerun one speed table (e.g. benchmark_forward.py) and replace it alone")
     args = ap.parse_args(argv)
+    if args.only:
+        found = [entry for entry in SPEED_SCRIPTS if entry[1] == args.only]
+        if not found:
+            ap.error(f"--only {args.only}: not one of {', '.join(e[1] for e in SPEED_SCRIPTS)}")
+        title, name, full, quick_args = found[0]
+        section = speed_section(title, name, quick_args if args.quick else full)
+        README.write_text(replace_speed_section(README.read_text(), name, section))
+        print(f"updated the scripts/{name} table of {README}")
+        return 0
     block = build_block(Path(args.study).resolve(), Path(args.out), args.quick)
     README.write_text(replace_between_markers(README.read_text(), block))
     print(f"updated {README} between {START} and {END}")

@@ -31,3 +31,20 @@ def test_readme_keeps_its_set_up_commands_first_and_has_the_markers():
     assert lines[4].startswith("python3 -m venv .venv && . .venv/bin/activate && pip install '.[test]'")
     text = "\n".join(lines)
     assert text.count(readme_tables.START) == 1 and text.count(readme_tables.END) == 1
+
+
+def test_one_speed_table_is_replaced_alone():
+    S, E = readme_tables.START, readme_tables.END
+    text = (f"head\n{S}\n### Measured speed\n\n**A** (`python scripts/a.py --x`):\n\n```text\nold a\n```\n\n"
+            f"**B** (`python scripts/b.py --y`):\n\n```text\nold b\n```\n{E}\ntail\n")
+    out = readme_tables.replace_speed_section(text, "b.py", "**B2** (`python scripts/b.py --z`):\n\n```text\nnew b\n```")
+    assert out == text.replace("**B** (`python scripts/b.py --y`):\n\n```text\nold b\n```",
+                               "**B2** (`python scripts/b.py --z`):\n\n```text\nnew b\n```")
+    with pytest.raises(ValueError, match="0 speed tables of scripts/c.py"):
+        readme_tables.replace_speed_section(text, "c.py", "x")
+
+
+def test_the_readme_has_one_table_of_each_speed_script():
+    text = (ROOT / "README.md").read_text()
+    for _, name, _, _ in readme_tables.SPEED_SCRIPTS:
+        assert readme_tables.replace_speed_section(text, name, "SECTION").count("SECTION") == 1

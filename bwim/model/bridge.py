@@ -405,7 +405,8 @@ class Beam:
         l = self.element_length
         for j, t in enumerate(terms):
             # zero outside the sensor's element(s): evaluate only the loads inside them
-            near = np.flatnonzero(np.any([(xs >= e * l) & (xs <= (e + 1) * l) for e, _, _ in t], axis=0))
+            # (the test of _fixed_end_moment, a = x - e l in [0, l], so the same loads are inside)
+            near = np.flatnonzero(np.any([(xs - e * l >= 0) & (xs - e * l <= l) for e, _, _ in t], axis=0))
             out[near, j] = self._fixed_end_moment(t, xs[near], np)
         return out
 
