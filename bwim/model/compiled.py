@@ -241,7 +241,7 @@ class CompiledFunction:
         except OSError:
             stderr = ""
         self.error = RuntimeError(f"compiled: the C compiler failed on the generated crossing "
-                                  f"chunk (exit {job.returncode}):\n{stderr}")
+                                  f"chunk (exit {job.returncode}); it said\n{stderr}")
 
     def _load(self) -> None:
         shutil.rmtree(self._tmp, ignore_errors=True)   # the generated source is no longer needed

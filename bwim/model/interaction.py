@@ -666,11 +666,17 @@ class BackendNote(UserWarning):
     """Why a crossing ran through the MX graph although ``simulation.backend = "auto"``."""
 
 
+_NOTE_REGISTRY: dict = {}
+"""The warnings registry of the notes (Python's default filter shows each text once a process)."""
+
+
 def _note_once(note: str) -> None:
-    """A one-line :class:`BackendNote`; Python's default warning filter shows each text once."""
+    """A :class:`BackendNote` printed on one line (``bwim.simulate:0: BackendNote: ...``; no
+    source line to quote)."""
     import warnings
 
-    warnings.warn(note, BackendNote, stacklevel=1)
+    warnings.warn_explicit(note, BackendNote, "bwim.simulate", 0, module="bwim.simulate",
+                           registry=_NOTE_REGISTRY)
 
 
 def _runner(graph: CrossingGraph, backend: str):
@@ -689,19 +695,19 @@ def _runner(graph: CrossingGraph, backend: str):
     from bwim.model.compiled import find_c_compiler
 
     if graph._compiled is None and find_c_compiler() is None:
-        _note_once("bwim: no C compiler (cc, gcc or clang) on PATH: the crossing runs through the "
+        _note_once("no C compiler (cc, gcc or clang) on PATH: the crossing runs through the "
                    "CasADi MX graph, several times slower; install one for the compiled backend")
         return graph, "casadi"
     try:
         runner = graph.compiled(wait=False)
     except RuntimeError as exc:                    # e.g. no writable cache folder
-        _note_once(f"bwim: the compiled backend is unavailable ({str(exc).splitlines()[0]}): "
+        _note_once(f"the compiled backend is unavailable ({str(exc).splitlines()[0]}): "
                    f"the crossing runs through the CasADi MX graph")
         return graph, "casadi"
     if runner.ready:
         return runner, "compiled"
     if runner.error is not None:
-        _note_once(f"bwim: {str(runner.error).splitlines()[0]}: the crossing runs through the "
+        _note_once(f"{str(runner.error).splitlines()[0]}: the crossing runs through the "
                    f"CasADi MX graph")
     return graph, "casadi"
 
