@@ -54,3 +54,24 @@ def test_a_second_simulate_of_the_same_structure_builds_nothing():
     for field in ("t", "measured_moments", "moments", "axle_forces", "bridge_displacements",
                   "vehicle_dofs"):
         assert np.array_equal(getattr(first, field), getattr(second, field)), field
+
+
+def test_the_measured_record_does_not_depend_on_the_memory_layout_of_the_crossing():
+    """The compiled backend returns its arrays in another memory order than the MX graph; the
+    noise's std is a reduction whose last bits depend on that order unless the record copies."""
+    from bwim.model.interaction import simulate_crossing
+    from bwim.model.measurement import measure
+
+    problem = bwim.load_problem(ROOT / "problems" / "noise_5pct.toml")
+    crossing = simulate_crossing(problem)
+    def flipped(v):
+        """``v`` in the other memory order (rows contiguous <-> columns contiguous)."""
+        if not isinstance(v, np.ndarray) or v.ndim != 2:
+            return v
+        return np.asfortranarray(v) if v.flags.c_contiguous else np.ascontiguousarray(v)
+
+    other = {k: flipped(v) for k, v in crossing.items()}
+    assert crossing["moments"].flags.c_contiguous != other["moments"].flags.c_contiguous
+    a, b = measure(problem, crossing), measure(problem, other)
+    assert np.array_equal(a.measured_moments, b.measured_moments)
+    assert np.array_equal(a.moments, b.moments)

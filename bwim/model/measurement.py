@@ -85,7 +85,9 @@ def static_peak_moments(problem: Problem, axle_positions=None) -> np.ndarray:
 def measure(problem: Problem, crossing: dict) -> Record:
     """Turn a crossing (from :func:`bwim.model.interaction.simulate_crossing`) into a :class:`Record`."""
     grid = crossing["grid"]
-    idx = slice(0, grid.n_steps + 1, grid.substeps)   # views of the crossing's arrays, no copies
+    # copies in NumPy's row order whatever the backend's layout: the noise's std (a reduction)
+    # and every later use then see the same array, so the record does not depend on the backend
+    idx = np.arange(0, grid.n_steps + 1, grid.substeps)
     moments = crossing["moments"][idx]
     meas = problem.measurement
     with np.errstate(over="ignore"):                # an overflow is refused just below
