@@ -228,7 +228,7 @@ def main(argv=None) -> int:
     def verdict(ok):
         return "met" if ok else "NOT met"
 
-    print(f"\nacceptance (issue 15), load average {load()}:")
+    print(f"\ntargets of the forward path, load average {load()}:")
     print(f"  warm bwim.simulate {t_default * 1e3:.2f} ms <= {WARM_LIMIT_S * 1e3:.0f} ms: "
           f"{verdict(t_default <= WARM_LIMIT_S)}")
     print(f"  careful NumPy loop / bwim.simulate = {t_base * 1e3:.1f} / {t_default * 1e3:.2f} = "
