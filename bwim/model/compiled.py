@@ -150,23 +150,21 @@ class CompiledFunction:
         self.error = None
         folder = cache_folder()
         tmp = Path(tempfile.mkdtemp(prefix="bwim_codegen_"))
-        cg = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
-        cg.add(fun)
-        cg.generate(str(tmp) + "/")
-        source = tmp / f"{self.name}.c"
+        try:
+            cg = ca.CodeGenerator(f"{self.name}.c", {"with_header": False})
+            cg.add(fun)
+            cg.generate(str(tmp) + "/")
+            self._code = (tmp / f"{self.name}.c").read_bytes()   # written again only to compile
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
         key = "\n".join([" ".join(COMPILER_FLAGS), cpu_identity()]).encode()
-        digest = hashlib.sha256(source.read_bytes() + key).hexdigest()[:16]
+        digest = hashlib.sha256(self._code + key).hexdigest()[:16]
         self.library = folder / f"{self.name}_{digest}.so"
         self._lock = self.library.with_name(self.library.name + ".lock")
-        self._source, self._tmp = source, tmp
         if self.library.exists():
             self._load()
         elif wait or not _lock_is_fresh(self._lock):   # else another process compiles it
-            try:
-                self._start()
-            except RuntimeError:
-                shutil.rmtree(tmp, ignore_errors=True)
-                raise
+            self._start()
             if wait:
                 self.wait()
         self.compile_time = time.perf_counter() - t0
@@ -174,8 +172,10 @@ class CompiledFunction:
     def _start(self) -> None:
         """Start the compiler: it writes a file of its own and renames it into place (``mv``:
         atomic within the folder), then removes the lock and the generated source."""
-        source, tmp = self._source, self._tmp
         compiler = c_compiler()                        # before the lock: no compiler, no lock
+        tmp = Path(tempfile.mkdtemp(prefix="bwim_codegen_"))
+        source = tmp / f"{self.name}.c"
+        source.write_bytes(self._code)
         partial = self.library.with_name(f"{self.library.name}.{os.getpid()}.{next(_SERIAL)}.tmp")
         try:
             fd = os.open(self._lock, os.O_CREAT | os.O_WRONLY | os.O_TRUNC)
@@ -244,7 +244,7 @@ class CompiledFunction:
                                   f"chunk (exit {job.returncode}); it said\n{stderr}")
 
     def _load(self) -> None:
-        shutil.rmtree(self._tmp, ignore_errors=True)   # the generated source is no longer needed
+        self._code = None                              # the generated source is no longer needed
         self._lib = ctypes.CDLL(str(self.library))
         name = self.name
         f = getattr(self._lib, name)
