@@ -172,7 +172,8 @@ def main(argv=None) -> int:
     cc = find_c_compiler()
     beam = interaction.beam_for(problem.bridge)
     n_steps = interaction.crossing_grid(problem, beam).n_steps
-    print(f"problem {shown}: {n_steps} steps, {beam.n_dof} bridge DOFs, {problem.n_axles} axles; "
+    print(f"{time.strftime('%Y-%m-%d')}, problem {shown}: {n_steps} steps, {beam.n_dof} bridge DOFs, "
+          f"{problem.n_axles} axles; "
           f"casadi {ca.__version__}, numpy {np.__version__}, C compiler "
           f"{Path(cc).name if cc else None}; BLAS threads {blas_threads()}; {os.cpu_count()} CPUs; "
           f"load average {load()}", flush=True)
