@@ -463,3 +463,59 @@ def test_harmonic_prior_covariance_matches_random_phase_draws():
         for amp, f, ph in forces[a].harmonics:
             draws[j] += amp * np.sin(2 * np.pi * f * t + ph + theta[f])
     np.testing.assert_allclose(draws @ draws.T / draws.shape[1], C, atol=0.03 * np.abs(C).max())
+
+
+# ------------------------------------------------------------------ the grid at once (issue 15)
+@pytest.mark.parametrize("usc", [False, True], ids=["plain", "usc"])
+@pytest.mark.parametrize("offsets, coordinates", [((0.0, 3.0), "nodal"), ((0.0, 3.0, 5.5), "modal")])
+def test_lambda_grid_by_one_svd_equals_the_dp_at_each_lambda(usc, offsets, coordinates):
+    """evaluate_lambda_grid's spectral path gives evaluate_lambda's numbers (the DP, one lambda at a
+    time) over a grid spanning 1e-6 .. 1e2, and so the same GCV choice."""
+    model, st, z = small_case(offsets, coordinates=coordinates)
+    grid = np.logspace(-6, 2, 9)
+    assert st.active.sum() <= D.SPECTRAL_GRID_MAX_UNKNOWNS
+    fast = D.evaluate_lambda_grid(model, st, z, grid, usc_fixed_point=usc)
+    ref = [D.evaluate_lambda(model, st, z, lam, usc_fixed_point=usc) for lam in grid]
+    for f in ("residual_norm", "solution_norm", "trace", "gcv"):
+        np.testing.assert_allclose([getattr(p, f) for p in fast], [getattr(p, f) for p in ref], rtol=1e-9,
+                                   err_msg=f)
+    assert int(np.argmin([p.gcv for p in fast])) == int(np.argmin([p.gcv for p in ref]))
+
+
+def test_lambda_grid_with_an_initial_state_equals_the_dp():
+    model, st, z = small_case((0.0, 3.0))
+    x0 = 1e-3 * np.random.default_rng(3).standard_normal(st.n_states)
+    grid = np.logspace(-4, 1, 5)
+    fast = D.evaluate_lambda_grid(model, st, z, grid, usc_fixed_point=True, x0=x0)
+    ref = [D.evaluate_lambda(model, st, z, lam, usc_fixed_point=True, x0=x0) for lam in grid]
+    np.testing.assert_allclose([p.gcv for p in fast], [p.gcv for p in ref], rtol=1e-9)
+
+
+def _usc_by_iteration(dp, z, tolerance, max_iterations):
+    """Figure 3.7 as drawn, steps 3-5 recomputed every iteration (the formulation before issue 15)."""
+    st, act = dp.stages, dp.stages.active
+    loads, _, _ = dp.solve(z)
+    c = D.axle_means(loads, act)
+    for it in range(1, max_iterations + 1):
+        p_s = np.where(act, c[None, :], np.nan)
+        z_s, _ = st.simulate(p_s)
+        p_d, fit_d, _ = dp.solve(z - z_s)
+        new = p_s + p_d
+        delta = np.linalg.norm(new[act] - loads[act]) / np.linalg.norm(new[act])
+        loads = new
+        if delta < tolerance:
+            return loads, z_s + fit_d, it
+        c = D.axle_means(loads, act)
+    return loads, z_s + fit_d, it
+
+
+def test_usc_from_unit_responses_equals_the_iteration_as_drawn():
+    """The USC iterations from one solve per axle (the map is affine in c) give the loads, fit and
+    iteration count of recomputing steps 3-5 at every iteration."""
+    model, st, z = small_case((0.0, 3.0, 5.5))
+    dp = D.TikhonovDP(st, model.load_penalty(0.3), model.moment_scale)
+    loads, fitted, rep = D.updated_static_component(dp, z, tolerance=1e-10, max_iterations=400, acceleration="none")
+    ref_loads, ref_fit, ref_it = _usc_by_iteration(dp, z, 1e-10, 400)
+    assert rep["iterations"] == ref_it > 5
+    np.testing.assert_allclose(loads[st.active], ref_loads[st.active], rtol=1e-11)
+    np.testing.assert_allclose(fitted, ref_fit, rtol=1e-11, atol=1e-11 * np.abs(z).max())

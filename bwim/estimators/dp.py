@@ -350,6 +350,14 @@ def updated_static_component(dp: TikhonovDP, moments, x0=None, tolerance: float 
     else:
         loads = np.asarray(initial, dtype=float)
     c = axle_means(loads, act)                                    # step 2
+    # Steps 3-5 are affine in c: Z_s = Z_0 + sum_i c_i Z_i (Z_i the response to axle i's unit
+    # load on its samples, Z_0 to X_0) and the DP is linear in the moments, so one simulation
+    # and one solve per axle (and one of Z - Z_0) give every iteration's P_d and fit exactly.
+    unit = [np.where(act & (np.arange(act.shape[1]) == i)[None, :], 1.0, 0.0) for i in range(act.shape[1])]
+    z_unit = [st.simulate(u)[0] for u in unit]
+    solved_unit = [dp.solve(zi)[:2] for zi in z_unit]
+    z_0 = st.simulate(np.zeros(act.shape), x0=x0)[0] if x0 is not None else np.zeros_like(z)
+    p_0, f_0, _ = dp.solve(z - z_0)
     memory = act.shape[1] + 1
     hist_c, hist_f = [], []
     deltas = []
@@ -358,9 +366,10 @@ def updated_static_component(dp: TikhonovDP, moments, x0=None, tolerance: float 
     fitted = None
     for it in range(1, int(max_iterations) + 1):
         p_s = np.where(act, c[None, :], np.nan)
-        z_s, _ = st.simulate(p_s, x0=x0)                          # step 3 (X_0 response included)
-        z_d = z - z_s                                             # step 4
-        p_d, fit_d, _ = dp.solve(z_d)                             # step 5 (zero initial state)
+        z_s = z_0 + sum(ci * zi for ci, zi in zip(c, z_unit))     # step 3 (X_0 response included)
+        # steps 4-5: P_d, fit of the DP on Z_d = Z - Z_s (zero initial state)
+        p_d = p_0 - sum(ci * pi for ci, (pi, _) in zip(c, solved_unit))
+        fit_d = f_0 - sum(ci * fi for ci, (_, fi) in zip(c, solved_unit))
         new = p_s + p_d                                           # step 6
         delta = float(np.linalg.norm(_flat(new, act) - _flat(loads, act))
                       / max(np.linalg.norm(_flat(new, act)), 1e-300))
@@ -466,6 +475,97 @@ def evaluate_lambda(model: StateSpaceModel, stages: Stages, moments, lam: float,
     n_z = z.size
     gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
     return LambdaPoint(float(lam), float(res), sol, float(trace), float(gcv))
+
+
+SPECTRAL_GRID_MAX_UNKNOWNS = 1500
+"""Up to this many unknown loads :func:`evaluate_lambda_grid` evaluates the whole grid from one
+SVD of the stacked system (its cost grows as the cube of the unknowns; beyond this the DP's
+``O(N n^2)`` per lambda is the cheaper of the two, measured in ``scripts/benchmark_dp.py``)."""
+
+
+@single_threaded
+def evaluate_lambda_grid(model: StateSpaceModel, stages: Stages, moments, lams, usc_fixed_point: bool,
+                         x0=None, progress: str | None = None) -> list[LambdaPoint]:
+    """:func:`evaluate_lambda` at every lambda of ``lams``, sharing what does not depend on lambda.
+
+    Up to :data:`SPECTRAL_GRID_MAX_UNKNOWNS` unknown loads: one SVD of the stacked system
+    ``Phi`` (:func:`stacked_system`, moments / g) makes every lambda cheap.  Plain Tikhonov:
+    ``Phi = U S V^T``, ``gamma = U^T Z``; then ``||Z - Z_hat||^2 = sum (rho gamma_i / (s_i^2 +
+    rho))^2 + ||(I - U U^T) Z||^2``, ``||P||^2 = sum (s_i gamma_i / (s_i^2 + rho))^2`` and
+    ``tr A = sum s_i^2 / (s_i^2 + rho)`` (Eq. 3.74's minimiser in the singular basis).  The USC
+    fixed point (the seminorm ``||(I - Pi) P||``) splits ``P = B c + V_perp d`` (``B`` the
+    orthonormal constant loads, ``V_perp`` its complement): ``c`` is unpenalised, so with ``M``
+    the projector off the columns of ``Phi B`` the problem in ``d`` is plain Tikhonov on
+    ``M Phi V_perp`` and data ``M Z``, its influence trace ``n_axles`` more.  The same numbers as
+    :func:`evaluate_lambda` to round-off (``tests/test_dp.py``).  Larger problems: one
+    :func:`evaluate_lambda` (the DP) per lambda.
+
+    ``progress``: the message of :func:`bwim.progress.report` (None: silent).
+    """
+    lams = [float(v) for v in lams]
+    if stages.active.sum() > SPECTRAL_GRID_MAX_UNKNOWNS:
+        points = []
+        for lam in lams:
+            points.append(evaluate_lambda(model, stages, moments, lam, usc_fixed_point=usc_fixed_point, x0=x0))
+            if progress:
+                report(len(points), len(lams), progress)
+        return points
+    g = model.moment_scale
+    act = stages.active
+    z = np.asarray(moments, dtype=float)
+    if x0 is not None:
+        z = z - stages.simulate(np.zeros(act.shape), x0=x0)[0]
+    z = z.reshape(-1) / g
+    Phi = _stacked_by_impulse_responses(stages) / g
+    n_static = 0
+    if usc_fixed_point:
+        n_static = act.shape[1]
+        basis = _constant_basis(act)
+        B = np.stack([_flat(basis[:, :, i], act) for i in range(n_static)], axis=1)
+        U, _ = np.linalg.qr(B, mode="complete")          # [B, V_perp], orthonormal
+        PU = Phi @ U
+        Qb, _ = np.linalg.qr(PU[:, :n_static])
+        Phi = PU[:, n_static:] - Qb @ (Qb.T @ PU[:, n_static:])
+        z = z - Qb @ (Qb.T @ z)
+    Us, s, _ = np.linalg.svd(Phi, full_matrices=False)
+    gamma = Us.T @ z
+    outside = float(np.sum((z - Us @ gamma) ** 2))         # the part of Z no load can fit
+    s2 = s * s
+    n_z = z.size
+    points = []
+    for lam in lams:
+        rho = model.load_penalty(lam) / g**2
+        res = math.sqrt(float(np.sum((rho / (s2 + rho) * gamma) ** 2)) + outside) * g
+        sol = math.sqrt(float(np.sum((s / (s2 + rho) * gamma) ** 2)))
+        trace = n_static + float(np.sum(s2 / (s2 + rho)))
+        gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
+        points.append(LambdaPoint(lam, float(res), sol, trace, float(gcv)))
+    if progress:
+        report(len(lams), len(lams), progress)
+    return points
+
+
+def _stacked_by_impulse_responses(stages: Stages) -> np.ndarray:
+    """:func:`stacked_system` from the impulse responses ``Q F^tau`` and one product with all G_l."""
+    N, k, n = stages.n_stages, stages.n_outputs, stages.n_states
+    act = stages.active
+    T = _Transition(stages.F, stages.F_blocks)
+    Y = np.empty((N, k, n))                                  # Y[tau] = Q F^tau
+    Yt = stages.Q.T.copy()
+    for tau in range(N):
+        Y[tau] = Yt.T
+        Yt = T.left_t(Yt)
+    cols = np.cumsum(act.ravel()).reshape(act.shape) - 1
+    Phi = np.zeros((N, k, int(act.sum())))
+    for l in range(N):
+        idx = np.flatnonzero(act[l])
+        if idx.size == 0:
+            continue
+        c = cols[l, idx]
+        Phi[l, :, c] = stages.D[l][:, idx].T
+        if l + 1 < N:
+            Phi[l + 1:, :, c] = Y[:N - l - 1] @ stages.G[l][:, idx]
+    return Phi.reshape(N * k, -1)
 
 
 def lcurve_corner(lams, residual_norms, solution_norms) -> tuple[float, np.ndarray]:
@@ -602,18 +702,17 @@ def harmonic_prior_covariance(forces, times, axle) -> np.ndarray:
 def select_lambda(model: StateSpaceModel, stages: Stages, moments, settings: MethodTwoSettings,
                   usc_fixed_point: bool) -> LambdaSelection:
     """The lambda of ``settings.regularization``: as given, or chosen over ``settings.lambda_grid``
-    by GCV (its minimum) or the L-curve (its corner), each lambda by :func:`evaluate_lambda` on the
-    whole record (USC's fixed point when ``usc_fixed_point``), with the report of the choice (grid,
-    GCV values, norms, traces, time)."""
+    by GCV (its minimum) or the L-curve (its corner), each lambda's numbers those of
+    :func:`evaluate_lambda` on the whole record (USC's fixed point when ``usc_fixed_point``), the
+    whole grid at once by :func:`evaluate_lambda_grid`, with the report of the choice (grid, GCV
+    values, norms, traces, time)."""
     t0 = time.perf_counter()
     rule = settings.regularization
     if not isinstance(rule, str):
         return LambdaSelection(rule="given", chosen=float(rule), time_s=0.0)
     grid = np.asarray(settings.lambda_grid, dtype=float)
-    points = []
-    for lam in grid:
-        points.append(evaluate_lambda(model, stages, moments, lam, usc_fixed_point=usc_fixed_point))
-        report(len(points), grid.size, f"{rule} over the lambda grid")
+    points = evaluate_lambda_grid(model, stages, moments, grid, usc_fixed_point,
+                                  progress=f"{rule} over the lambda grid")
     if rule == "gcv":
         lam = points[int(np.argmin([p.gcv for p in points]))].lam
     else:
