@@ -416,3 +416,81 @@ def test_identify_cli_mhe_writes_window_times_and_the_real_time_factor(tmp_path)
     assert s["window_statuses"] == ["solved"] * s["windows"]
     assert len(s["load_errors_percent"]) == 2 and all(e < 10 for e in s["load_errors_percent"])
     assert (tmp_path / "loads.csv").read_text().splitlines()[0] == "t,P_1,P_2"
+
+
+# ------------------------------------------------------------------ issue 15: the window at its structural cost
+def _packed_window(static=True, W=25, s0=40, seed=1):
+    """A window's parameter vector with a non-trivial prior (the exact arrival cost after s0 samples)."""
+    _, rec, model, st, _ = small_record()
+    g = model.moment_scale
+    z = rec.measured_moments / g / 1e5
+    rho_i = model.load_penalty(1e-2) / g**2
+    est = M.MovingHorizonEstimator(st, model.load_penalty(1e-2), g, W, solver="direct",
+                                   regularization="usc" if static else "tikhonov")
+    qp, _ = M.window_qp(est.structure)
+    prior = M.ArrivalCost(st.F, st.Q / g, rho_i, st.n_axles, static, F_blocks=st.F_blocks)
+    prior.advance(z[:s0], st.G[:s0], st.D[:s0] / g, st.active[:s0])
+    sl = slice(s0, s0 + W)
+    kw = dict(Psi=prior.Psi, A=prior.A + np.eye(st.n_axles) * 1e-3, b=prior.b) if static else {}
+    p = qp.pack(est._f_values, st.Q / g, z[sl], st.G[sl], st.D[sl] / g, st.active[sl], prior.xhat, prior.L,
+                rho_i, **kw)
+    return qp, p
+
+
+@pytest.mark.parametrize("static", [True, False], ids=["usc", "tikhonov"])
+def test_direct_window_data_in_numpy_equal_the_casadi_condensing(static):
+    """DirectWindow's NumPy QP data (H, g and the map back to e) are CondensedWindow's CasADi graph's."""
+    qp, p = _packed_window(static)
+    assert isinstance(qp, M.window.DirectWindow)
+    H, g, KB = qp.numeric_data(p)
+    out = qp.data(p)
+    ref_H, ref_g, ref_KB = np.asarray(out[0]), np.asarray(out[1]).ravel(), np.asarray(out[4])
+    np.testing.assert_allclose(H, ref_H, rtol=0, atol=1e-12 * np.abs(ref_H).max())
+    np.testing.assert_allclose(g, ref_g, rtol=0, atol=1e-12 * np.abs(ref_g).max())
+    np.testing.assert_allclose(KB, ref_KB, rtol=0, atol=1e-10 * np.abs(ref_KB).max())
+
+
+def test_direct_window_solution_is_the_unbounded_qp_minimiser():
+    """Without bounds the direct solve satisfies H v = -g to round-off (qpOASES agrees to 1e-8)."""
+    qp, p = _packed_window(True)
+    lb, ub = qp.bounds(np.ones((qp.W, qp.a), bool), -np.inf, np.inf)
+    sol = qp.solve(p, lb, ub)
+    H, g, _ = qp.numeric_data(p)
+    assert sol.success and sol.status == "solved"
+    assert np.linalg.norm(H @ sol.x + g) <= 1e-10 * np.linalg.norm(g)
+
+
+@pytest.mark.parametrize("static", [True, False], ids=["usc", "tikhonov"])
+def test_arrival_cost_over_a_block_equals_sample_by_sample(static):
+    """ArrivalCost.advance over T samples gives T calls of step's covariance, mean, Psi, A, b."""
+    _, rec, model, st, _ = small_record()
+    g = model.moment_scale
+    z = rec.measured_moments / g / 1e5
+    rho_i = model.load_penalty(1e-2) / g**2
+    one = M.ArrivalCost(st.F, st.Q / g, rho_i, st.n_axles, static, F_blocks=st.F_blocks)
+    blk = M.ArrivalCost(st.F, st.Q / g, rho_i, st.n_axles, static, F_blocks=st.F_blocks)
+    for s, e in ((0, 7), (7, 27), (27, 47), (47, 50)):        # before, as and after axles enter
+        for j in range(s, e):
+            one.step(z[j], st.G[j], st.D[j] / g, st.active[j])
+        blk.advance(z[s:e], st.G[s:e], st.D[s:e] / g, st.active[s:e])
+    S1, S2 = one.L @ one.L.T, blk.L @ blk.L.T
+    np.testing.assert_allclose(S2, S1, rtol=0, atol=1e-11 * np.abs(S1).max())
+    np.testing.assert_allclose(blk.xhat, one.xhat, rtol=0, atol=1e-11 * np.abs(one.xhat).max())
+    if static:
+        for name in ("Psi", "A", "b"):
+            ref = getattr(one, name)
+            np.testing.assert_allclose(getattr(blk, name), ref, rtol=0, atol=1e-10 * np.abs(ref).max(), err_msg=name)
+    assert blk.steps == one.steps == 50 and np.array_equal(blk.seen, one.seen)
+
+
+def test_default_mhe_reproduces_dp_usc_on_the_last_window():
+    """The default solver (direct) with the exact arrival cost: the last window is DP+USC's."""
+    _, rec, model, st, _ = small_record()
+    z = rec.measured_moments
+    rho = model.load_penalty(1e-2)
+    dp = D.TikhonovDP(st, rho, model.moment_scale)
+    whole, _, rep = D.updated_static_component(dp, z, tolerance=1e-13)
+    res = M.MovingHorizonEstimator(st, rho, model.moment_scale, 30, step=5).run(z)
+    assert M.DEFAULT_SOLVER == "direct"
+    assert rel_err(res.last_window_loads, whole[-30:]) < 1e-9
+    np.testing.assert_allclose(res.static_component, D.axle_means(whole, st.active), rtol=1e-9)

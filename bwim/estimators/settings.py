@@ -40,21 +40,22 @@ LAMBDA_RULES = ("gcv", "lcurve")
 COORDINATES = ("modal", "nodal")
 USC_ACCELERATIONS = ("anderson", "none")
 
-MHE_SOLVERS = ("hpipm", "osqp", "qpoases", "ipopt")
-"""Solvers whose MHE window solutions agree with a dense least-squares solve to 1e-6 (tested)."""
+MHE_SOLVERS = ("direct", "hpipm", "osqp", "qpoases", "ipopt")
+"""Solvers whose MHE window solutions agree with a dense least-squares solve to 1e-6 (tested);
+"direct" is the condensed window's linear solve (:class:`bwim.estimators.mhe.window.DirectWindow`)."""
 
 MHE_FORMULATIONS = ("condensed", "banded")
 MHE_REGULARIZATIONS = ("usc", "tikhonov")
 
 MHE_SOLVER_FORMULATIONS = {"hpipm": ("banded",), "osqp": ("condensed",), "qpoases": ("condensed",),
-                           "ipopt": MHE_FORMULATIONS}
+                           "ipopt": MHE_FORMULATIONS, "direct": ("condensed",)}
 """Formulations each MHE solver supports (verified to 1e-6).  Not listed: osqp on the banded form
 (with active bounds it did not reach eps 1e-10 within 100000 ADMM iterations), hpipm on the
 condensed form (its plugin needs the OCP stage structure), qpoases on the banded form (a dense
 active-set method on thousands of variables)."""
 
 MHE_DEFAULT_FORMULATION = {"hpipm": "banded", "osqp": "condensed", "qpoases": "condensed",
-                           "ipopt": "condensed"}
+                           "ipopt": "condensed", "direct": "condensed"}
 """Formulation used when none is given: the fastest measured on the reference record
 (scripts/compare_solvers_mhe.py; :mod:`bwim.estimators.mhe`)."""
 
@@ -65,9 +66,9 @@ the reference problem, OSQP stops at "maximum iterations" from lambda = 1e8 (a S
 CasADi's OSQP interface fails with an internal error at 1e100, 1e150 and 1e300.  DP's Riccati
 recursion takes any lambda (1e300 gives 0 kN loads, flagged by :mod:`bwim.trust`)."""
 
-MHE_DEFAULT_SOLVER = "osqp"
-"""MHE solver when none is given: the fastest on the 120-state reference record
-(scripts/compare_solvers_mhe.py)."""
+MHE_DEFAULT_SOLVER = "direct"
+"""MHE solver when none is given: the window's linear solve (its bounded windows by OSQP), the
+fastest on the 120-state reference record (scripts/compare_solvers_mhe.py)."""
 
 
 class SettingKeyError(ValueError):

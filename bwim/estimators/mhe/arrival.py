@@ -92,6 +92,7 @@ class ArrivalCost:
         self.b = np.zeros(a)
         self.seen = np.zeros(a, dtype=bool)
         self.steps = 0
+        self._powers = {}
 
     def _f(self, X):
         """F X for X (n, m), in O(n m) with the modal model's four diagonal blocks."""
@@ -131,3 +132,65 @@ class ArrivalCost:
         self.seen |= np.asarray(active, dtype=bool)
         self.steps += 1
 
+    def _block_matrices(self, T: int):
+        """``O_T = [Q; Q F; ...; Q F^(T-1)]`` (T k, n) and ``F^m`` for m = 0..T (kept per T)."""
+        got = self._powers.get(T)
+        if got is None:
+            pw = [np.eye(self.F.shape[0])]
+            for _ in range(T):
+                pw.append(self.F @ pw[-1])
+            got = (np.vstack([self.Q @ pw[m] for m in range(T)]), pw)
+            self._powers = {T: got}                        # one step size at a time (the last may differ)
+        return got
+
+    def advance(self, z, G, D, active):
+        """:meth:`step` over T samples at once: z (T, k), G (T, n, a), D (T, k, a), active (T, a).
+
+        The T samples are one measurement of ``[X_j; P_j .. P_{j+T-1}]``:
+        ``Z = O_T X_j + Phi P + v`` and ``X_{j+T} = F^T X_j + C P`` (``Phi`` block lower
+        triangular with ``Q F^(i-l-1) G_l`` below the diagonal and ``D_l`` on it, ``C`` the blocks
+        ``F^(T-1-l) G_l``), so one QR of the array ``[[I, O_T L, Phi C_P^1/2], [0, F^T L, C
+        C_P^1/2]]`` gives the same ``L L^T``, mean, ``Psi``, ``A`` and ``b`` as T calls of
+        :meth:`step` (the prediction-error decomposition does not depend on how the innovations
+        are grouped), with one factorisation instead of T.
+        """
+        z = np.asarray(z, dtype=float)
+        active = np.asarray(active, dtype=bool)
+        T, k = z.shape
+        n = self.F.shape[0]
+        O, pw = self._block_matrices(T)
+        L = self.L
+        cols = [(l, i) for l in range(T) for i in np.flatnonzero(active[l])]
+        na = len(cols)
+        kT = k * T
+        pre = np.zeros((kT + n, kT + n + na))
+        pre[:kT, :kT] = np.eye(kT)
+        pre[:kT, kT:kT + n] = O @ L
+        pre[kT:, kT:kT + n] = pw[T] @ L
+        Phi = np.zeros((kT, na))                             # the response to each active load
+        Cm = np.zeros((n, na))
+        for q, (l, i) in enumerate(cols):
+            Phi[l * k:(l + 1) * k, q] = D[l][:, i]
+            if l + 1 < T:
+                Phi[(l + 1) * k:, q] = O[:(T - l - 1) * k] @ G[l][:, i]
+            Cm[:, q] = pw[T - 1 - l] @ G[l][:, i]
+        pre[:kT, kT + n:] = Phi * self.sigma
+        pre[kT:, kT + n:] = Cm * self.sigma
+        post = np.linalg.qr(pre.T, mode="r").T               # lower triangular (kT + n, kT + n)
+        s_half = post[:kT, :kT]
+        kbar = post[kT:, :kT]
+        self.L = post[kT:, kT:].copy()
+        nu0 = scipy.linalg.solve_triangular(s_half, z.ravel() - O @ self.xhat, lower=True, check_finite=False)
+        self.xhat = pw[T] @ self.xhat + kbar @ nu0
+        if self.static:
+            a = self.Psi.shape[1]
+            mask = np.zeros((na, a))                         # each active load's axle
+            for q, (_, i) in enumerate(cols):
+                mask[q, i] = 1.0
+            hc = O @ self.Psi + Phi @ mask
+            Nc = scipy.linalg.solve_triangular(s_half, hc, lower=True, check_finite=False)
+            self.A += Nc.T @ Nc
+            self.b += Nc.T @ nu0
+            self.Psi = pw[T] @ self.Psi + Cm @ mask - kbar @ Nc
+        self.seen |= active.any(axis=0)
+        self.steps += T

@@ -349,8 +349,7 @@ class MovingHorizonEstimator:
                 last_loads = P_w
                 # move the prior to the next window's first sample
                 if self.arrival and w + 1 < starts.size:
-                    for j in range(s, nxt):
-                        prior.step(zi[j], st.G[j], Di[j], active[j])
+                    prior.advance(zi[s:nxt], st.G[s:nxt], Di[s:nxt], active[s:nxt])
                 window_times[w] = time.perf_counter() - t0
         loads = np.where(active, final_int * ps, np.nan)
         last_window = np.where(active[N - W:], last_loads * ps, np.nan)

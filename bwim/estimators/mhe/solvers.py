@@ -73,7 +73,7 @@ def tuned_solver_options(solver: str, overrides: dict | None = None) -> dict:
     (nested dicts of plugin options merged, :func:`bwim.estimators.options.merge_options`).
     """
     base = {"error_on_fail": False, "print_time": False}
-    if solver == "osqp":
+    if solver in ("osqp", "direct"):     # direct: OSQP's, for the windows its bounds cut
         base.update({"osqp": {"eps_abs": 1e-10, "eps_rel": 1e-10, "polish": True,
                               "polish_refine_iter": 5, "max_iter": 20000, "verbose": False,
                               "eps_prim_inf": 1e-14, "eps_dual_inf": 1e-14},
@@ -114,7 +114,7 @@ def check_solver(solver) -> str:
                          f"{', '.join(SUPPORTED_SOLVERS)}")
     import casadi as ca
 
-    available = ca.has_nlpsol(name) if name == "ipopt" else ca.has_conic(name)
+    available = ca.has_nlpsol(name) if name == "ipopt" else ca.has_conic("osqp" if name == "direct" else name)
     if not available:
         raise ValueError(f"identification.mhe_solver: {name!r} is not available in this CasADi build")
     return name
@@ -159,6 +159,8 @@ def build_qp_solver(solver: str, h_sparsity, a_sparsity, options: dict):
     non-zeros as parameters (constant Hessian and Jacobians, so one Newton step without bounds)."""
     import casadi as ca
 
+    if solver == "direct":      # its bounded windows go to OSQP (window.DirectWindow)
+        solver = "osqp"
     if solver == "ipopt":
         n_x = int(h_sparsity.size1())
         nh, na = h_sparsity.nnz(), a_sparsity.nnz()

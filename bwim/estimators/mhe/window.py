@@ -62,6 +62,7 @@ from dataclasses import dataclass
 import time
 
 import numpy as np
+import scipy.linalg
 
 from bwim.cache import StructureCache
 from bwim.estimators.mhe.solvers import (FORMULATIONS, build_qp_solver, call_solver,
@@ -365,6 +366,7 @@ class CondensedWindow(WindowQP):
         col = l * a + i
         rr, cc = j * k + r, col
         src = np.where(j == l, nM + r + k * col, (j - l - 1) * k + r + W * k * col)
+        self._phi_index = (rr, cc, src)                              # for the numeric condensing
         sp = ca.Sparsity.triplet(W * k, W * a, rr.tolist(), cc.tolist())
         order = np.lexsort((rr, cc))                                 # triplets -> column-major nz
         V = ca.vertcat(ca.vec(M), ca.vec(sym["D"]))
@@ -561,6 +563,120 @@ class BandedWindow(WindowQP):
         return x0, lam_x0, lam_g0
 
 
+class DirectWindow(CondensedWindow):
+    """The condensed window solved by a linear solve (solver ``"direct"``).
+
+    Without bounds the window problem is an unconstrained QP, ``H v = -g`` with ``H`` positive
+    definite: its solution is exact (to round-off), where an iterative QP solver stops at its
+    tolerance.  The QP data are :class:`CondensedWindow`'s, formed here in NumPy (BLAS) from the
+    same parameter vector rather than by evaluating the CasADi graph (whose dense products are
+    plain loops): ``O = [Q; Q F; ...]`` is kept while F and Q do not change, the rest is
+    products with it (:meth:`numeric_data`).  With bounds, a solution that keeps them is the
+    bounded QP's solution too (the KKT conditions hold with zero multipliers); one that does not
+    goes to OSQP (:func:`bwim.estimators.mhe.solvers.tuned_solver_options` of ``"direct"`` are
+    OSQP's), warm-started from it.  The rate penalty's data come from the CasADi graph.
+    """
+
+    def __init__(self, structure: WindowStructure):
+        super().__init__(structure)
+        rows, cols = self.f_sparsity.get_triplet()
+        self._f_rc = (np.asarray(rows, dtype=int), np.asarray(cols, dtype=int))
+        self._o_key = None
+        self._O = None
+        ac, a, W = self.ac, self.a, self.W
+        if ac:    # rho ||P - m c||^2 = rho ||R v||^2, R = [-mask | I] (rows j a + i)
+            self._r_rows = np.tile(np.arange(W) * a, a) + np.repeat(np.arange(a), W)
+            self._r_cols = np.repeat(np.arange(a), W)
+
+    def _observability(self, F, Q):
+        """O = [Q; Q F; ...; Q F^(W-1)] (W k, n), recomputed only when F or Q change."""
+        key = (F.tobytes(), Q.tobytes())
+        if key != self._o_key:
+            rows = [Q]
+            for _ in range(self.W - 1):
+                rows.append(rows[-1] @ F)
+            self._O = np.vstack(rows)
+            self._o_key = key
+        return self._O
+
+    def numeric_data(self, p):
+        """``(H, g, KB)`` of :meth:`CondensedWindow._qp_data` from the parameter vector ``p``."""
+        lay = self.layout
+        n, a, k, W, ac = self.n, self.a, self.k, self.W, self.ac
+        nv = ac + a * W
+
+        def block(name):
+            lo, hi, shape = lay.blocks[name]
+            return p[lo:hi].reshape(shape, order="F")
+
+        F = np.zeros((n, n))
+        F[self._f_rc] = block("F").ravel()
+        Q, G, D, L = block("Q"), block("G"), block("D"), block("L")
+        O = self._observability(F, Q)
+        M = O @ G                                                     # (W k, W a): Q F^m G_l
+        rr, cc, src = self._phi_index
+        Phi = np.zeros((W * k, W * a))
+        Phi[rr, cc] = np.concatenate([M.ravel(order="F"), D.ravel(order="F")])[src]
+        J = np.hstack([O @ block("Psi"), Phi]) if ac else Phi
+        r0 = block("z").ravel(order="F") - O @ block("xhat").ravel()
+        OL = O @ L
+        K = OL.T @ OL
+        K[np.diag_indices(n)] += 1.0
+        B = OL.T @ np.hstack([J, r0[:, None]])
+        KB = scipy.linalg.cho_solve(scipy.linalg.cho_factor(K, lower=True, check_finite=False), B,
+                                    check_finite=False)
+        H = J.T @ J - B[:, :nv].T @ KB[:, :nv]
+        grad = -(J.T @ r0 - B[:, :nv].T @ KB[:, nv])
+        rho = float(block("rho")[0, 0])
+        idx = np.arange(ac, nv)
+        H[idx, idx] += rho
+        if ac:
+            m = block("m")                                             # (a, W)
+            Rc = np.zeros((a * W, a))
+            Rc[self._r_rows, self._r_cols] = -m.ravel()
+            # R^T R = [[Rc^T Rc, Rc^T], [Rc, I]]
+            H[:a, :a] += rho * (Rc.T @ Rc) + block("A")
+            H[ac:, :a] += rho * Rc
+            H[:a, ac:] += rho * Rc.T
+            grad[:a] -= block("b").ravel()
+        return H + H.T, 2 * grad, KB
+
+    def solve(self, p, lbx, ubx, x0=None, lam_x0=None, lam_g0=None) -> WindowSolution:
+        """The linear solve (module doc of the class); OSQP where it leaves the bounds."""
+        t0 = time.perf_counter()
+        if self.ar:
+            out = self.data(p)
+            H, g, KB = np.asarray(out[0]), np.asarray(out[1]).ravel(), np.asarray(out[4])
+        else:
+            H, g, KB = self.numeric_data(p)
+        t1 = time.perf_counter()
+        self.data_time += t1 - t0
+        self.calls += 1
+        status, success, iterations = "solved", True, 1
+        try:
+            xv = -scipy.linalg.cho_solve(scipy.linalg.cho_factor(H, lower=True, check_finite=False), g,
+                                         check_finite=False)
+        except np.linalg.LinAlgError:
+            xv = None
+            status, success = "not positive definite", False
+        lam_x = np.zeros(self.n_x)
+        if xv is not None and not (np.all(xv >= lbx) and np.all(xv <= ubx)):
+            args = solver_arguments("osqp", H, g, np.zeros((0, self.n_x)), np.zeros(0), lbx, ubx, 0,
+                                    x0=np.clip(xv, lbx, ubx), lam_x0=lam_x0)
+            res = call_solver(self.solver, "osqp", args, first_call=False)
+            xv = np.asarray(res["x"]).ravel()
+            lam_x = np.asarray(res["lam_x"]).ravel()
+            status, success = window_status("osqp", self.solver.stats(), xv, self.structure.options)
+            iterations = iteration_count(self.solver.stats())
+        if xv is None or not np.all(np.isfinite(xv)):
+            xv = np.zeros(self.n_x) if xv is None else xv
+            success = False
+        e, c = self._prior_parts(xv, [H, g, None, None, KB])
+        return WindowSolution(x=xv, lam_x=lam_x, lam_g=None, e=e, c=np.asarray(c),
+                              loads=xv[self.load_indices()], status=status, success=success,
+                              iterations=iterations, solve_time=time.perf_counter() - t0)
+
+
 WINDOW_CLASSES = {cls.formulation: cls for cls in (CondensedWindow, BandedWindow)}
 """The window class of each formulation in :data:`~bwim.estimators.mhe.solvers.FORMULATIONS`."""
 
@@ -581,4 +697,5 @@ bridges stays within 16; a banded window QP holds a large sparse KKT pattern."""
 def window_qp(structure: WindowStructure) -> tuple[WindowQP, bool]:
     """The built window problem for ``structure`` (the :class:`WindowQP` subclass of its
     formulation) and whether it came from the cache."""
-    return QP_CACHE.lookup(structure, lambda: window_class(structure.formulation)(structure))
+    cls = DirectWindow if structure.solver == "direct" else window_class(structure.formulation)
+    return QP_CACHE.lookup(structure, lambda: cls(structure))
