@@ -540,8 +540,8 @@ def evaluate_lambda_grid(model: StateSpaceModel, stages: Stages, moments, lams, 
         trace = n_static + float(np.sum(s2 / (s2 + rho)))
         gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
         points.append(LambdaPoint(lam, float(res), sol, trace, float(gcv)))
-    if progress:
-        report(len(lams), len(lams), progress)
+        if progress:
+            report(len(points), len(lams), progress)
     return points
 
 

@@ -41,9 +41,10 @@ def check_method(method: str, settings, problem) -> None:
         from bwim.estimators.mhe import tuned_solver_options
 
         name = settings.solver
-        if not (ca.has_nlpsol(name) if name == "ipopt" else ca.has_conic(name)):
+        plugin = "osqp" if name == "direct" else name          # direct's bounded windows: OSQP
+        if not (ca.has_nlpsol(name) if name == "ipopt" else ca.has_conic(plugin)):
             raise ValueError(f"identification.mhe_solver: {name!r} is not available in this CasADi build")
-        if settings.solver_options and name in ("osqp", "ipopt"):
+        if settings.solver_options and name in ("osqp", "ipopt", "direct"):
             # a one-variable problem of the same plugin (hpipm needs its stage structure, and
             # qpOASES prints a banner, so their options are checked when the windows are built)
             opts = tuned_solver_options(name, settings.solver_options)
@@ -52,7 +53,7 @@ def check_method(method: str, settings, problem) -> None:
                 if name == "ipopt":
                     ca.nlpsol("bwim_check", "ipopt", {"x": x, "f": x * x}, opts)
                 else:
-                    ca.conic("bwim_check", name, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, opts)
+                    ca.conic("bwim_check", plugin, {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity(0, 1)}, opts)
             except RuntimeError as exc:
                 raise ValueError(f"identification.mhe_solver_options = {shorten(str(settings.solver_options))} "
                                  f"({name}): {one_line(exc)}") from None
