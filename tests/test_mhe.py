@@ -441,7 +441,7 @@ def _packed_window(static=True, W=25, s0=40, seed=1):
 def test_direct_window_data_in_numpy_equal_the_casadi_condensing(static):
     """DirectWindow's NumPy QP data (H, g and the map back to e) are CondensedWindow's CasADi graph's."""
     qp, p = _packed_window(static)
-    assert isinstance(qp, M.window.DirectWindow)
+    assert isinstance(qp, M.DirectWindow)
     H, g, KB = qp.numeric_data(p)
     out = qp.data(p)
     ref_H, ref_g, ref_KB = np.asarray(out[0]), np.asarray(out[1]).ravel(), np.asarray(out[4])

@@ -12,9 +12,10 @@ before -- gives the loads of the samples leaving the horizon.  The parts:
 
 * :mod:`~bwim.estimators.mhe.window`: the window QP, its structure (the cache key) and parameter
   layout, its condensed and banded formulations (:class:`WindowQP`, :class:`CondensedWindow`,
-  :class:`BandedWindow`) and the cache of built problems (:func:`window_qp`);
+  :class:`BandedWindow`), the condensed window's linear solve (:class:`DirectWindow`, the default
+  solver ``direct``) and the cache of built problems (:func:`window_qp`);
 * :mod:`~bwim.estimators.mhe.arrival`: the arrival cost, a square-root Kalman filter
-  (:class:`ArrivalCost`), with its derivation;
+  (:class:`ArrivalCost`, advanced a step of samples at a time), with its derivation;
 * :mod:`~bwim.estimators.mhe.solvers`: the supported QP solvers, their tuned options
   (:func:`tuned_solver_options`), how each is called and its status;
 * :mod:`~bwim.estimators.mhe.estimator`: the window loop (:class:`MovingHorizonEstimator`,
@@ -42,14 +43,14 @@ from bwim.estimators.mhe.estimator import (DEFAULT_STEP_FRACTION, DEFAULT_WINDOW
 from bwim.estimators.mhe.solvers import (DEFAULT_FORMULATION, DEFAULT_SOLVER, FORMULATIONS, HPIPM_INF,
                                          SOLVER_FORMULATIONS, SUPPORTED_SOLVERS, check_solver,
                                          tuned_solver_options)
-from bwim.estimators.mhe.window import (QP_CACHE, BandedWindow, CondensedWindow, WindowQP,
+from bwim.estimators.mhe.window import (QP_CACHE, BandedWindow, CondensedWindow, DirectWindow, WindowQP,
                                         WindowSolution, WindowStructure, window_qp)
 from bwim.estimators.settings import MHESettings, resolve
 from bwim.model.statespace import loads_at_samples, uniform_record
 
 _SOLVER_FORMULATIONS = SOLVER_FORMULATIONS     # the name scripts and tests have used
 
-__all__ = ["ArrivalCost", "BandedWindow", "CondensedWindow", "DEFAULT_FORMULATION", "DEFAULT_SOLVER",
+__all__ = ["ArrivalCost", "BandedWindow", "CondensedWindow", "DirectWindow", "DEFAULT_FORMULATION", "DEFAULT_SOLVER",
            "DEFAULT_STEP_FRACTION", "DEFAULT_WINDOW_MAX", "DEFAULT_WINDOW_S", "FORMULATIONS",
            "HPIPM_INF", "MHEResult", "MovingHorizonEstimator", "QP_CACHE", "REGULARIZATIONS",
            "SOLVER_FORMULATIONS", "SUPPORTED_SOLVERS", "WindowQP", "WindowSolution",

@@ -4,7 +4,9 @@ is built and called, and its status in one vocabulary.
 Supported solvers (:data:`SUPPORTED_SOLVERS`, each checked against a dense least-squares (BVLS
 with bounds) solution of the same window to 1e-6 and against each other window after window in
 tests/test_mhe.py): ``osqp`` (condensed; eps 1e-10 with polishing -- at its default tolerance
-it is percent-level wrong), ``qpoases`` (condensed: a dense active-set method), ``hpipm``
+it is percent-level wrong), ``direct`` (condensed: the unconstrained window's linear solve in
+NumPy, :class:`bwim.estimators.mhe.window.DirectWindow`; windows whose solution leaves the bounds go
+to OSQP with OSQP's options), ``qpoases`` (condensed: a dense active-set method), ``hpipm``
 (banded: its plugin needs the stage structure) and ``ipopt`` (both; ``hessian_constant``,
 ``jac_c_constant``: one iteration without bounds).  Their tuned options and why:
 :func:`tuned_solver_options`.  The formulations themselves are :mod:`bwim.estimators.mhe.window`'s.
@@ -43,10 +45,15 @@ DEFAULT_FORMULATION = _settings.MHE_DEFAULT_FORMULATION
 :mod:`bwim.estimators.mhe.window`)."""
 
 DEFAULT_SOLVER = _settings.MHE_DEFAULT_SOLVER
-"""MHE solver when neither ``solver=`` nor ``identification.mhe_solver`` names one: the fastest
-on the 120-state reference record at 200 Hz with the default window and step
-(scripts/compare_solvers_mhe.py measures a window's QP data and solve): osqp, ahead of Ipopt and
-qpOASES, all condensed, and of the banded hpipm and Ipopt.  With few states the banded form
+"""MHE solver when neither ``solver=`` nor ``identification.mhe_solver`` names one: ``direct``,
+the fastest on the 120-state reference record with the default window and step
+(scripts/benchmark_mhe.py, scripts/compare_solvers_mhe.py): a window's QP data are dense products
+that BLAS forms several times faster than CasADi's evaluation of the condensing graph, and
+without bounds the QP is a linear solve, exact where OSQP stops at its tolerance (before issue
+15 the default was osqp; the emitted loads moved by 6e-10 of the largest load on the reference
+record at 200 Hz, where direct's agree with the fixed-lag DP+USC solution to 5e-14 and osqp's
+to 1.6e-10).  Of the iterative solvers osqp is ahead of Ipopt and qpOASES, all condensed, and of
+the banded hpipm and Ipopt.  With few states the banded form
 gains (:mod:`bwim.estimators.mhe.window`): with 10 modes (20 states) the banded hpipm is the
 fastest at W = 100 and osqp at W = 50."""
 

@@ -48,6 +48,9 @@ formed from the parameters (:data:`WINDOW_CLASSES`):
   states outnumber the loads 60 to 1 and the banded form's stage factorisations cost O(W n^3).
   Most of what remains is CasADi's evaluation of the condensing (dense products); JIT-compiling
   it did not help (same loops).
+* :class:`DirectWindow` (solver ``"direct"``, the default): the condensed window's data formed in
+  NumPy from the same parameters and the unconstrained QP solved by Cholesky (bounded windows
+  whose solution leaves the bounds by OSQP).
 * :class:`BandedWindow` (``"banded"``): states as variables with the gap constraints
   ``F X_j + G_j P_j - X_{j+1}`` in the stage order hpipm needs (``[x0 u0 x1 u1 ...]``, the static
   component and the previous load as extra states, a terminal state without control), and for
@@ -642,7 +645,7 @@ class DirectWindow(CondensedWindow):
         return H + H.T, 2 * grad, KB
 
     def solve(self, p, lbx, ubx, x0=None, lam_x0=None, lam_g0=None) -> WindowSolution:
-        """The linear solve (module doc of the class); OSQP where it leaves the bounds."""
+        """``H v = -g`` by Cholesky (the class doc); OSQP where ``v`` leaves the bounds."""
         t0 = time.perf_counter()
         if self.ar:
             out = self.data(p)
