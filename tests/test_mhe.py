@@ -442,7 +442,8 @@ def test_direct_window_data_in_numpy_equal_the_casadi_condensing(static):
     """DirectWindow's NumPy QP data (H, g and the map back to e) are CondensedWindow's CasADi graph's."""
     qp, p = _packed_window(static)
     assert isinstance(qp, M.DirectWindow)
-    H, g, KB = qp.numeric_data(p)
+    H, g, CY = qp.numeric_data(p)
+    KB = qp.prior_map(CY)
     out = qp.data(p)
     ref_H, ref_g, ref_KB = np.asarray(out[0]), np.asarray(out[1]).ravel(), np.asarray(out[4])
     np.testing.assert_allclose(H, ref_H, rtol=0, atol=1e-12 * np.abs(ref_H).max())

@@ -599,11 +599,13 @@ class DirectWindow(CondensedWindow):
             for _ in range(self.W - 1):
                 rows.append(rows[-1] @ F)
             self._O = np.vstack(rows)
+            self._gram = self._O.T @ self._O
             self._o_key = key
         return self._O
 
     def numeric_data(self, p):
-        """``(H, g, KB)`` of :meth:`CondensedWindow._qp_data` from the parameter vector ``p``."""
+        """``(H, g, KB)`` of :meth:`CondensedWindow._qp_data` from the parameter vector ``p``
+        (``KB`` as the pair ``(C, Y)``, ``K = C C^T``, ``KB = C^-T Y``: see :meth:`prior_map`)."""
         lay = self.layout
         n, a, k, W, ac = self.n, self.a, self.k, self.W, self.ac
         nv = ac + a * W
@@ -622,14 +624,16 @@ class DirectWindow(CondensedWindow):
         Phi[rr, cc] = np.concatenate([M.ravel(order="F"), D.ravel(order="F")])[src]
         J = np.hstack([O @ block("Psi"), Phi]) if ac else Phi
         r0 = block("z").ravel(order="F") - O @ block("xhat").ravel()
-        OL = O @ L
-        K = OL.T @ OL
+        # K = I + (O L)^T (O L) = I + L^T Gram L with the constant Gram = O^T O; with K = C C^T
+        # and Y = C^-1 B: B^T K^-1 B = Y^T Y (a symmetric product) and KB = C^-T Y
+        K = L.T @ (self._gram @ L)
         K[np.diag_indices(n)] += 1.0
-        B = OL.T @ np.hstack([J, r0[:, None]])
-        KB = scipy.linalg.cho_solve(scipy.linalg.cho_factor(K, lower=True, check_finite=False), B,
-                                    check_finite=False)
-        H = J.T @ J - B[:, :nv].T @ KB[:, :nv]
-        grad = -(J.T @ r0 - B[:, :nv].T @ KB[:, nv])
+        C = scipy.linalg.cholesky(K, lower=True, check_finite=False)
+        B = L.T @ (O.T @ np.hstack([J, r0[:, None]]))
+        Y = scipy.linalg.solve_triangular(C, B, lower=True, check_finite=False)
+        Yv = Y[:, :nv]
+        H = J.T @ J - Yv.T @ Yv
+        grad = -(J.T @ r0 - Yv.T @ Y[:, nv])
         rho = float(block("rho")[0, 0])
         idx = np.arange(ac, nv)
         H[idx, idx] += rho
@@ -642,7 +646,21 @@ class DirectWindow(CondensedWindow):
             H[ac:, :a] += rho * Rc
             H[:a, ac:] += rho * Rc.T
             grad[:a] -= block("b").ravel()
-        return H + H.T, 2 * grad, KB
+        return H + H.T, 2 * grad, (C, Y)
+
+    @staticmethod
+    def prior_map(CY) -> np.ndarray:
+        """KB = K^-1 B (the condensed form's map back to e) from :meth:`numeric_data`'s ``(C, Y)``."""
+        C, Y = CY
+        return scipy.linalg.solve_triangular(C.T, Y, lower=False, check_finite=False)
+
+    def _prior_parts(self, x, out):
+        KB = out[4]
+        if isinstance(KB, tuple):       # (C, Y): e = C^-T (Y_r - Y_v x), without forming K^-1 B
+            C, Y = KB
+            e = scipy.linalg.solve_triangular(C.T, Y[:, -1] - Y[:, :-1] @ x, lower=False, check_finite=False)
+            return e, (x[:self.ac] if self.ac else np.zeros(self.a))
+        return super()._prior_parts(x, out)
 
     def solve(self, p, lbx, ubx, x0=None, lam_x0=None, lam_g0=None) -> WindowSolution:
         """``H v = -g`` by Cholesky (the class doc); OSQP where ``v`` leaves the bounds."""
