@@ -9,8 +9,9 @@ README is touched):
   (Eq. 3.88) and its COST 323 class (bwim.studies.cost323), from the study's results.csv (rows already
   computed in ``--out`` are reused: a rerun is cheap);
 * **speed**: the output of ``scripts/compare_solvers_static.py`` (Method I, Ipopt against
-  sqpmethod), ``scripts/benchmark_dp.py`` (DP and DP+USC against the dense solve) and
-  ``scripts/benchmark_forward.py`` (the forward model), each as printed.
+  sqpmethod), ``scripts/benchmark_dp.py`` (DP and DP+USC against the dense solve),
+  ``scripts/benchmark_forward.py`` (the forward model) and ``scripts/benchmark_mhe.py`` (the
+  moving horizon against its path before issue 15), each as printed.
 
 A script that is missing or fails is reported in its place, so the README says what was not
 measured.  Times depend on the machine: the block records the date, the CPU count and Python.
@@ -40,6 +41,8 @@ SPEED_SCRIPTS = [
      "benchmark_dp.py", ["--repeat", "5"], ["--repeat", "2", "--no-dense"]),
     ("Forward model: bwim.simulate against a careful NumPy loop (reference problem)",
      "benchmark_forward.py", ["--repeats", "7"], ["--repeats", "5"]),
+    ("Method II: the moving horizon's real-time factor with its defaults (reference, 200 Hz and 1 kHz)",
+     "benchmark_mhe.py", ["--repeat", "3"], ["--repeat", "1", "--rates", "200"]),
 ]
 
 
