@@ -9,7 +9,7 @@ static correction on) it prints the median wall time over ``--repeat`` runs of
 * DP: the backward Riccati recursion and one solve at a fixed lambda (Eqs. 3.82-3.85),
 * DP+USC: the same plus Figure 3.7's iterations,
 * DP+USC with the lambda chosen by GCV over the default grid (25 lambdas), end to end
-  (``identify_dp``, one run), against today's path in the same run (before issue 15: one DP per
+  (``identify_dp``, one run), against the previous path in the same run (one DP per
   lambda by ``evaluate_lambda``, then Figure 3.7 recomputing steps 3-5 at every iteration),
   with the largest relative difference of the GCV values, norms and traces and of the loads,
 * the dense route: building the stacked system Phi (N k x N a) and solving the same
@@ -51,7 +51,7 @@ def median_time(func, repeat):
 
 
 def previous_path(model, st, z, grid):
-    """DP+USC with GCV as before issue 15: one DP per lambda, USC steps 3-5 at every iteration."""
+    """DP+USC with GCV by the previous path: one DP per lambda, USC steps 3-5 at every iteration."""
     points = [D.evaluate_lambda(model, st, z, lam, usc_fixed_point=True) for lam in grid]
     lam = points[int(np.argmin([p.gcv for p in points]))].lam
     dp = D.TikhonovDP(st, model.load_penalty(lam), model.moment_scale)
@@ -88,7 +88,7 @@ def main(argv=None):
     ap.add_argument("--lam", type=float, default=0.05, help="lambda for the timed solves")
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-dense", action="store_true", help="skip the dense solve")
-    ap.add_argument("--no-previous", action="store_true", help="skip today's path (before issue 15)")
+    ap.add_argument("--no-previous", action="store_true", help="skip the previous path")
     args = ap.parse_args(argv)
 
     path = Path(args.problem)
@@ -154,7 +154,7 @@ def main(argv=None):
               f"{t_build:>15.2f} {t_solve:>15.2f} {agree:>19.2e} "
               f"{' '.join(f'{e:.2f}' for e in err):>18} {' '.join(f'{e:+.2f}' for e in werr):>19}")
     print(f"load average (1, 5, 15 min) at the end: {' '.join(f'{v:.2f}' for v in os.getloadavg())}; "
-          f"'before': the path before issue 15 (one DP per lambda, USC steps 3-5 every iteration); "
+          f"'before': the previous path (one DP per lambda, USC steps 3-5 every iteration); "
           f"max rel diff: lambda, GCV values, norms, traces (relative) and loads (relative to the "
           f"largest) against it")
 

@@ -1,5 +1,5 @@
-"""Real-time factor of the moving-horizon estimator with its defaults, against the path before
-issue 15 in the same run.
+"""Real-time factor of the moving-horizon estimator with its defaults, against the previous path
+in the same run.
 
 The record: ``problems/reference.toml`` (smooth road, 20 m/s, no noise) sampled at each of
 ``--rates``; the model and window are the defaults (all FE DOFs as modes, 120 states; W = 0.5 s
@@ -9,7 +9,7 @@ capped at 100 samples, a solve every W / 5 samples), lambda DP+USC's GCV choice 
 * **default**: ``MovingHorizonEstimator`` with the default solver (``direct``: the condensed
   window's QP data in NumPy and its linear solve) and the arrival cost advanced a step at a time
   (``ArrivalCost.advance``);
-* **before**: the path before issue 15: OSQP on the CasADi-condensed window and the arrival cost
+* **before**: the previous path: OSQP on the CasADi-condensed window and the arrival cost
   updated sample by sample (``ArrivalCost.step``),
 
 and prints, as medians over ``--repeat`` runs after a warm-up (the window problem is built once
@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @contextmanager
 def sample_by_sample_arrival():
-    """ArrivalCost.advance as the loop of ArrivalCost.step it replaced (the path before issue 15)."""
+    """ArrivalCost.advance as the loop of ArrivalCost.step it replaced (the previous path)."""
     fast = ArrivalCost.advance
 
     def advance(self, z, G, D_, active):

@@ -11,7 +11,7 @@ README is touched):
 * **speed**: the output of ``scripts/compare_solvers_static.py`` (Method I, Ipopt against
   sqpmethod), ``scripts/benchmark_dp.py`` (DP and DP+USC against the dense solve),
   ``scripts/benchmark_forward.py`` (the forward model) and ``scripts/benchmark_mhe.py`` (the
-  moving horizon against its path before issue 15), each as printed.
+  moving horizon against its previous path), each as printed.
 
 A script that is missing or fails is reported in its place, so the README says what was not
 measured.  Times depend on the machine: the block records the date, the CPU count and Python.

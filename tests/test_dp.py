@@ -465,7 +465,7 @@ def test_harmonic_prior_covariance_matches_random_phase_draws():
     np.testing.assert_allclose(draws @ draws.T / draws.shape[1], C, atol=0.03 * np.abs(C).max())
 
 
-# ------------------------------------------------------------------ the grid at once (issue 15)
+# ------------------------------------------------------------------ the grid at once
 @pytest.mark.parametrize("usc", [False, True], ids=["plain", "usc"])
 @pytest.mark.parametrize("offsets, coordinates", [((0.0, 3.0), "nodal"), ((0.0, 3.0, 5.5), "modal")])
 def test_lambda_grid_by_one_svd_equals_the_dp_at_each_lambda(usc, offsets, coordinates):
@@ -492,7 +492,7 @@ def test_lambda_grid_with_an_initial_state_equals_the_dp():
 
 
 def _usc_by_iteration(dp, z, tolerance, max_iterations):
-    """Figure 3.7 as drawn, steps 3-5 recomputed every iteration (the formulation before issue 15)."""
+    """Figure 3.7 as drawn, steps 3-5 recomputed every iteration (the previous formulation, kept as the reference)."""
     st, act = dp.stages, dp.stages.active
     loads, _, _ = dp.solve(z)
     c = D.axle_means(loads, act)

@@ -418,7 +418,7 @@ def test_identify_cli_mhe_writes_window_times_and_the_real_time_factor(tmp_path)
     assert (tmp_path / "loads.csv").read_text().splitlines()[0] == "t,P_1,P_2"
 
 
-# ------------------------------------------------------------------ issue 15: the window at its structural cost
+# ------------------------------------------------------------------ the window at its structural cost
 def _packed_window(static=True, W=25, s0=40, seed=1):
     """A window's parameter vector with a non-trivial prior (the exact arrival cost after s0 samples)."""
     _, rec, model, st, _ = small_record()

@@ -148,7 +148,7 @@ def test_defaults_are_those_of_the_estimators_before_the_settings_model():
     mhe = S.settings_for("mhe")
     assert (mhe.window, mhe.step, mhe.solver, mhe.mhe_regularization, mhe.arrival_cost, mhe.nonnegative,
             mhe.load_cap, mhe.rate_penalty, mhe.formulation_used, mhe.solver_options) == (
-        None, None, "direct", "usc", True, False, None, 0.0, "condensed", None)  # issue 15: was "osqp"
+        None, None, "direct", "usc", True, False, None, 0.0, "condensed", None)  # osqp before the direct solve
 
 
 # ---------------------------------------------------------------------------- reachable

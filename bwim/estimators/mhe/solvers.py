@@ -49,10 +49,10 @@ DEFAULT_SOLVER = _settings.MHE_DEFAULT_SOLVER
 the fastest on the 120-state reference record with the default window and step
 (scripts/benchmark_mhe.py, scripts/compare_solvers_mhe.py): a window's QP data are dense products
 that BLAS forms several times faster than CasADi's evaluation of the condensing graph, and
-without bounds the QP is a linear solve, exact where OSQP stops at its tolerance (before issue
-15 the default was osqp; the emitted loads moved by 6e-10 of the largest load on the reference
-record at 200 Hz, where direct's agree with the fixed-lag DP+USC solution to 5e-14 and osqp's
-to 1.6e-10).  Of the iterative solvers osqp is ahead of Ipopt and qpOASES, all condensed, and of
+without bounds the QP is a linear solve, exact where OSQP stops at its tolerance (the default was
+osqp before; the emitted loads moved by 6e-10 of the largest load on the reference record at
+200 Hz, where direct's agree with the fixed-lag DP+USC solution to 5e-14 and osqp's to 1.6e-10).
+Of the iterative solvers osqp is ahead of Ipopt and qpOASES, all condensed, and of
 the banded hpipm and Ipopt.  With few states the banded form
 gains (:mod:`bwim.estimators.mhe.window`): with 10 modes (20 states) the banded hpipm is the
 fastest at W = 100 and osqp at W = 50."""
