@@ -477,10 +477,11 @@ def evaluate_lambda(model: StateSpaceModel, stages: Stages, moments, lam: float,
     return LambdaPoint(float(lam), float(res), sol, float(trace), float(gcv))
 
 
-SPECTRAL_GRID_MAX_UNKNOWNS = 1500
+SPECTRAL_GRID_MAX_UNKNOWNS = 1000
 """Up to this many unknown loads :func:`evaluate_lambda_grid` evaluates the whole grid from one
-SVD of the stacked system (its cost grows as the cube of the unknowns; beyond this the DP's
-``O(N n^2)`` per lambda is the cheaper of the two, measured in ``scripts/benchmark_dp.py``)."""
+SVD of the stacked system.  The SVD's cost grows as the cube of the unknowns, the DP's as their
+number (``O(N n^2)`` a lambda): on the bundled problems the SVD was several times faster at 400
+and 600 unknowns, slightly at 834 and no faster at 1200."""
 
 
 @single_threaded
