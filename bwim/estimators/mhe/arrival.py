@@ -133,13 +133,14 @@ class ArrivalCost:
         self.steps += 1
 
     def _block_matrices(self, T: int):
-        """``O_T = [Q; Q F; ...; Q F^(T-1)]`` (T k, n) and ``F^m`` for m = 0..T (kept per T)."""
+        """``O_T = [Q; Q F; ...; Q F^(T-1)]`` (T k, n), ``F^(T-1-l)`` for l = 0..T-1 stacked
+        (T, n, n) and ``F^T`` (kept per T)."""
         got = self._powers.get(T)
         if got is None:
             pw = [np.eye(self.F.shape[0])]
             for _ in range(T):
                 pw.append(self.F @ pw[-1])
-            got = (np.vstack([self.Q @ pw[m] for m in range(T)]), pw)
+            got = (np.vstack([self.Q @ pw[m] for m in range(T)]), np.stack(pw[T - 1::-1]), pw[T])
             self._powers = {T: got}                        # one step size at a time (the last may differ)
         return got
 
@@ -158,22 +159,23 @@ class ArrivalCost:
         active = np.asarray(active, dtype=bool)
         T, k = z.shape
         n = self.F.shape[0]
-        O, pw = self._block_matrices(T)
+        O, powers, FT = self._block_matrices(T)
         L = self.L
-        cols = [(l, i) for l in range(T) for i in np.flatnonzero(active[l])]
-        na = len(cols)
+        ls, axes = np.nonzero(active)                       # the active loads, sample-major
+        na = ls.size
         kT = k * T
         pre = np.zeros((kT + n, kT + n + na))
         pre[:kT, :kT] = np.eye(kT)
         pre[:kT, kT:kT + n] = O @ L
-        pre[kT:, kT:kT + n] = pw[T] @ L
-        Phi = np.zeros((kT, na))                             # the response to each active load
-        Cm = np.zeros((n, na))
-        for q, (l, i) in enumerate(cols):
-            Phi[l * k:(l + 1) * k, q] = D[l][:, i]
-            if l + 1 < T:
-                Phi[(l + 1) * k:, q] = O[:(T - l - 1) * k] @ G[l][:, i]
-            Cm[:, q] = pw[T - 1 - l] @ G[l][:, i]
+        pre[kT:, kT:kT + n] = FT @ L
+        G = np.asarray(G, dtype=float)
+        Gq = G[ls, :, axes].T                                # (n, na): G_l[:, i] of each active load
+        # Phi: row block i > l of load q (sample l) is Q F^(i-l-1) G_l[:, i] = row i - l - 1 of O G_q,
+        # the block i = l is D_l[:, i], the blocks above are zero
+        shift = np.arange(kT)[:, None] - (ls[None, :] + 1) * k
+        Phi = np.where(shift >= 0, np.take_along_axis(O @ Gq, np.maximum(shift, 0), axis=0), 0.0)
+        Phi[ls[:, None] * k + np.arange(k)[None, :], np.arange(na)[:, None]] = np.asarray(D)[ls, :, axes]
+        Cm = (powers @ G)[ls, :, axes].T                     # F^(T-1-l) G_l[:, i]
         pre[:kT, kT + n:] = Phi * self.sigma
         pre[kT:, kT + n:] = Cm * self.sigma
         post = np.linalg.qr(pre.T, mode="r").T               # lower triangular (kT + n, kT + n)
@@ -181,16 +183,15 @@ class ArrivalCost:
         kbar = post[kT:, :kT]
         self.L = post[kT:, kT:].copy()
         nu0 = scipy.linalg.solve_triangular(s_half, z.ravel() - O @ self.xhat, lower=True, check_finite=False)
-        self.xhat = pw[T] @ self.xhat + kbar @ nu0
+        self.xhat = FT @ self.xhat + kbar @ nu0
         if self.static:
             a = self.Psi.shape[1]
             mask = np.zeros((na, a))                         # each active load's axle
-            for q, (_, i) in enumerate(cols):
-                mask[q, i] = 1.0
+            mask[np.arange(na), axes] = 1.0
             hc = O @ self.Psi + Phi @ mask
             Nc = scipy.linalg.solve_triangular(s_half, hc, lower=True, check_finite=False)
             self.A += Nc.T @ Nc
             self.b += Nc.T @ nu0
-            self.Psi = pw[T] @ self.Psi + Cm @ mask - kbar @ Nc
+            self.Psi = FT @ self.Psi + Cm @ mask - kbar @ Nc
         self.seen |= active.any(axis=0)
         self.steps += T
