@@ -20,8 +20,13 @@ def simulate(problem: Problem, progress=None) -> Record:
     """Simulate the problem's crossing and measure it (Sections 3.2.5 and 3.3).
 
     A second call with a problem of the same structure reuses the built CasADi graph.
-    ``progress(done, total)`` is called as the crossing advances, if given.
+    ``progress(done, total)`` is called as the crossing advances, if given.  A traffic problem
+    (``[traffic]``) gives the whole record, event by event (:func:`bwim.traffic.simulate_traffic`).
     """
+    if problem.traffic is not None:
+        from bwim.traffic import simulate_traffic
+
+        return simulate_traffic(problem, progress=progress)
     from bwim.model.interaction import simulate_crossing
     from bwim.model.measurement import measure
 

@@ -10,6 +10,7 @@ This is the only module that knows the TOML keys.  A problem file has the sectio
                     forces in place of the half-car (offset, static, harmonics or values)
 ``[[vehicles]]``    in place of ``[vehicle]``: an event of several vehicles, each with speed,
                     entry_time and a vehicle description (``file`` or inline)
+``[traffic]``       in place of both: a continuous record of traffic (see below)
 ``[road]``          profile ("smooth", "ISO-A".."ISO-H" or a CSV path), seed
 ``[sensors]``       positions [m from the left support]
 ``[measurement]``   sampling_rate [Hz], noise_level (Ep), noise_seed
@@ -19,10 +20,29 @@ This is the only module that knows the TOML keys.  A problem file has the sectio
 Relative paths in a problem file are taken from the file's folder.  Every error names the key.
 The vehicle tables become :attr:`Problem.passages`, what crosses the bridge, whose kind
 :attr:`Problem.crosses` states: "vehicle", "forces" or "geometry".
+
+Traffic
+-------
+``[traffic]`` makes the problem a continuous record of ``duration`` [s] from t = 0 (simulated by
+:mod:`bwim.traffic`: vehicles on the bridge at once coupled in one event, the bridge vibrating
+freely between events).  Keys: ``duration`` [s]; ``approach`` [s] (default 0): each event starts
+this long before its first vehicle's front axle reaches x = 0, every vehicle of it on the
+approach road.  The vehicles are either listed, ``[[traffic.vehicles]]`` with ``file`` (or the
+description inline), ``speed`` [m/s] and one of ``entry_time`` [s] (front axle at x = 0),
+``headway`` [s] (front axle at x = 0 this long after the previous vehicle's; the first's after
+t = 0) or ``gap`` [s] (after the previous vehicle's rear axle passed x = 0); or drawn,
+``[traffic.population]`` with ``seed``, ``speed`` and ``headway`` (a number or a distribution
+table as in a study's ``[random]``: uniform, loguniform, normal, integers, choice, or
+``{distribution = "exponential", mean, minimum}``: minimum + an exponential of mean - minimum),
+``first_entry`` [s] (default 1), optional ``count`` (at most this many), and
+``[[traffic.population.vehicles]]`` with ``file`` and ``share`` (relative frequency).  Drawn
+vehicles arrive until the next would not leave the bridge before the record ends.  Every
+vehicle must have left the bridge by ``duration``.  The passages are every vehicle of the
+record in order of entry; :attr:`Problem.traffic` holds the rest.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 import math
 import tomllib
@@ -171,6 +191,38 @@ class IdentificationSettings:
         return (type(self), (dict(self.values),))
 
 
+@dataclass(frozen=True)
+class TrafficSettings:
+    """``[traffic]``: a continuous record of ``duration`` [s] from t = 0; each simulated event
+    starts ``approach`` [s] before its first vehicle's front axle is at x = 0.  ``population``:
+    how the vehicles were given ("list", or "population seed N")."""
+
+    duration: float
+    approach: float = 0.0
+    population: str = "list"
+
+    def __post_init__(self):
+        check_positive("traffic.duration", self.duration)
+        check_nonnegative("traffic.approach", self.approach)
+        object.__setattr__(self, "duration", float(self.duration))
+        object.__setattr__(self, "approach", float(self.approach))
+
+    def check(self, passages, span: float) -> None:
+        """Every passage a vehicle model entering at t >= 0 (an event that would start before
+        t = 0 starts at 0, with a shorter approach) and off the bridge by ``duration``; a
+        ValueError naming the vehicle otherwise."""
+        for j, p in enumerate(passages):
+            if p.kind != "vehicle":
+                raise ValueError(f"traffic.vehicles[{j}]: traffic is of vehicle models, got {p.kind}")
+            if p.entry_time < 0:
+                raise ValueError(f"traffic.vehicles[{j}].entry_time = {p.entry_time:g} s: the "
+                                 f"record starts at t = 0")
+            exit_ = p.entry_time + p.crossing_duration(span)
+            if exit_ > self.duration:
+                raise ValueError(f"traffic.vehicles[{j}]: leaves the bridge at {exit_:g} s, after "
+                                 f"traffic.duration = {self.duration:g} s")
+
+
 PASSAGE_KINDS = ("vehicle", "forces", "geometry")
 """What a :class:`Passage` is: a vehicle model, prescribed moving forces, or axle geometry only."""
 
@@ -290,6 +342,7 @@ class Problem:
     simulation: SimulationSettings = SimulationSettings()
     identification: IdentificationSettings = IdentificationSettings()
     source: Path | None = None
+    traffic: TrafficSettings | None = None
 
     def __post_init__(self):
         pos = check_finite_array("sensors.positions", self.sensor_positions)
@@ -310,6 +363,8 @@ class Problem:
                              f"{' and '.join(kinds)} ({[p.kind for p in passages]})")
         if kinds == ["forces"] and len(passages) > 1:
             raise ValueError(f"passages: prescribed forces cross as one passage, got {len(passages)}")
+        if self.traffic is not None:
+            self.traffic.check(self.passages, self.bridge.span)
 
     @property
     def crosses(self) -> str:
@@ -403,7 +458,13 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     )
     _no_leftovers(b, "bridge")
 
-    if "vehicles" in data:
+    traffic = None
+    if "traffic" in data:
+        if "vehicle" in data or "vehicles" in data or "forces" in data:
+            raise ValueError("problem: [traffic] replaces [vehicle], [[vehicles]] and [[forces]]; "
+                             "give only [traffic]")
+        traffic, passages = _traffic(_section(data, "traffic"), source, bridge.span)
+    elif "vehicles" in data:
         if "vehicle" in data:
             raise ValueError("problem: give either [vehicle] or [[vehicles]], not both")
         if "forces" in data:
@@ -443,7 +504,7 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     _no_leftovers(data, "problem file top level")
     return Problem(bridge=bridge, sensor_positions=sensors, passages=passages, road=road,
                    measurement=measurement, simulation=simulation, identification=identification,
-                   source=source)
+                   source=source, traffic=traffic)
 
 
 def _vehicle_table(v: dict, data: dict, source: Path | None) -> Passage:
@@ -552,6 +613,160 @@ def _vehicles(entries, source: Path | None) -> tuple[Passage, ...]:
         else:
             vehicle = vehicle_from_dict(e, name)
         out.append(Passage(speed, entry_time, vehicle=vehicle))
+    return tuple(out)
+
+
+_POPULATION_KEYS = ("seed", "speed", "headway", "first_entry", "count", "vehicles")
+
+
+def _vehicle_at(e: dict, name: str, source: Path | None):
+    """The vehicle model of a traffic entry: ``file`` (relative to the problem file) or inline."""
+    if "file" in e:
+        path = Path(_take(e, name, "file"))
+        if not path.is_absolute() and source is not None:
+            path = source.parent / path
+        return load_vehicle(path)
+    return vehicle_from_dict(e, name)
+
+
+def _traffic(t: dict, source: Path | None, span: float) -> tuple[TrafficSettings, tuple[Passage, ...]]:
+    """``[traffic]``: duration, approach and either ``[[traffic.vehicles]]`` or
+    ``[traffic.population]`` (see the module docstring); the settings and every passage."""
+    duration = _take(t, "traffic", "duration", kind=float)
+    approach = _take(t, "traffic", "approach", 0.0, kind=float)
+    settings = TrafficSettings(duration, approach)          # checks both before the vehicles
+    has_list, has_pop = "vehicles" in t, "population" in t
+    if has_list == has_pop:
+        raise ValueError("traffic: give either [[traffic.vehicles]] or [traffic.population]")
+    if has_list:
+        entries = _take(t, "traffic", "vehicles")
+        _no_leftovers(t, "traffic")
+        if not isinstance(entries, list) or not entries:
+            raise ValueError("traffic.vehicles: must be an array of tables [[traffic.vehicles]]")
+        passages = []
+        for j, entry in enumerate(entries):
+            e = dict(entry)
+            name = f"traffic.vehicles[{j}]"
+            speed = _take(e, name, "speed", kind=float)
+            check_positive(f"{name}.speed", speed)
+            timing = [k for k in ("entry_time", "headway", "gap") if k in e]
+            if len(timing) != 1:
+                raise ValueError(f"{name}: give exactly one of entry_time, headway or gap, got "
+                                 f"{', '.join(timing) or 'none'}")
+            value = _take(e, name, timing[0], kind=float)
+            if timing[0] != "entry_time":
+                check_positive(f"{name}.{timing[0]}", value)
+            vehicle = _vehicle_at(e, name, source)
+            _no_leftovers(e, name)
+            prev = passages[-1] if passages else None
+            if timing[0] == "entry_time":
+                entry_time = value
+            elif timing[0] == "headway":
+                entry_time = (prev.entry_time if prev else 0.0) + value
+            else:
+                entry_time = (prev.entry_time + prev.axle_offsets[-1] / prev.speed if prev else 0.0) + value
+            if prev is not None and entry_time < prev.entry_time:
+                raise ValueError(f"{name}.entry_time = {entry_time:g} s is before the previous "
+                                 f"vehicle's ({prev.entry_time:g} s): list the vehicles in order of entry")
+            passages.append(Passage(speed, entry_time, vehicle=vehicle))
+        return settings, tuple(passages)
+    pop = _take(t, "traffic", "population")
+    _no_leftovers(t, "traffic")
+    if not isinstance(pop, dict):
+        raise ValueError("traffic.population must be a table")
+    pop = dict(pop)
+    name = "traffic.population"
+    seed = _take(pop, name, "seed", kind=int)
+    _check_seed(f"{name}.seed", seed)
+    speed = _distribution(pop, name, "speed")
+    headway = _distribution(pop, name, "headway")
+    first = _take(pop, name, "first_entry", 1.0, kind=float)
+    check_nonnegative(f"{name}.first_entry", first)
+    count = _take(pop, name, "count", None, kind=int)
+    if count is not None:
+        check_positive(f"{name}.count", count)
+    entries = _take(pop, name, "vehicles")
+    _no_leftovers(pop, name)
+    if not isinstance(entries, list) or not entries:
+        raise ValueError(f"{name}.vehicles: must be an array of tables [[{name}.vehicles]]")
+    models, shares = [], []
+    for j, entry in enumerate(entries):
+        e = dict(entry)
+        vname = f"{name}.vehicles[{j}]"
+        share = _take(e, vname, "share", 1.0, kind=float)
+        check_positive(f"{vname}.share", share)
+        models.append(_vehicle_at(e, vname, source))
+        _no_leftovers(e, vname)
+        shares.append(share)
+    passages = draw_traffic(models, shares, speed, headway, seed, settings, first, count, span)
+    if not passages:
+        raise ValueError(f"{name}: no vehicle fits in traffic.duration = {duration:g} s")
+    return replace(settings, population=f"population seed {seed}"), passages
+
+
+def _distribution(table: dict, sec: str, key: str):
+    """A number or a distribution table (a study's, or exponential with mean and minimum)."""
+    spec = _take(table, sec, key)
+    where = f"{sec}.{key}"
+    if isinstance(spec, dict):
+        spec = dict(spec)
+        if spec.get("distribution") == "exponential":
+            mean = _take(dict(spec), where, "mean", kind=float)
+            minimum = _take(dict(spec), where, "minimum", 0.0, kind=float)
+            extra = sorted(set(spec) - {"distribution", "mean", "minimum"})
+            if extra:
+                raise ValueError(f"{where}: unknown key(s) {', '.join(extra)} for an exponential distribution")
+            check_nonnegative(f"{where}.minimum", minimum)
+            if not mean > minimum:
+                raise ValueError(f"{where}.mean must exceed its minimum {minimum:g}, got {mean:g}")
+            return spec
+        from bwim.studies.study import _check_distribution
+
+        _check_distribution(where, spec)
+        return spec
+    if isinstance(spec, bool) or not isinstance(spec, (int, float)):
+        raise ValueError(f"{where} must be a number or a distribution table, got {shown(spec)}")
+    check_positive(where, spec)
+    return float(spec)
+
+
+def _draw_value(spec, rng) -> float:
+    if not isinstance(spec, dict):
+        return float(spec)
+    if spec["distribution"] == "exponential":
+        lo = float(spec.get("minimum", 0.0))
+        return lo + float(rng.exponential(float(spec["mean"]) - lo))
+    from bwim.studies.study import _draw
+
+    return float(_draw(spec, rng))
+
+
+def draw_traffic(models, shares, speed, headway, seed: int, settings: TrafficSettings,
+                 first_entry: float = 1.0, count: int | None = None, span: float | None = None
+                 ) -> tuple[Passage, ...]:
+    """Vehicles drawn from ``models`` with relative frequencies ``shares``, speeds and headways
+    (numbers or distribution tables, see the module docstring) from
+    ``numpy.random.default_rng(seed)``: the first front axle at x = 0 at ``first_entry`` [s],
+    each next one a headway after the previous; drawn until ``count`` or until a vehicle would
+    not leave a bridge of ``span`` [m] (default 0: its rear axle passes x = 0) before
+    ``settings.duration``.  A function of its arguments only."""
+    rng = np.random.default_rng(seed)
+    p = np.asarray(shares, dtype=float)
+    p = p / p.sum()
+    out, entry = [], max(float(first_entry), settings.approach)
+    while count is None or len(out) < count:
+        model = models[int(rng.choice(len(models), p=p))]
+        v = _draw_value(speed, rng)
+        if not v > 0:
+            raise ValueError(f"traffic.population.speed: drew {v:g} m/s; speeds must be positive")
+        passage = Passage(v, entry, vehicle=model)
+        if entry + passage.crossing_duration(span or 0.0) > settings.duration:
+            break
+        out.append(passage)
+        h = _draw_value(headway, rng)
+        if not h > 0:
+            raise ValueError(f"traffic.population.headway: drew {h:g} s; headways must be positive")
+        entry += h
     return tuple(out)
 
 

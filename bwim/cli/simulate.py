@@ -3,7 +3,9 @@
 Writes ``truth.csv`` (``t``, axle positions ``x_i``, axle forces ``P_i`` [N], moments ``M_j``
 [N m]), ``measurements.csv`` (``t``, the measured ``M_j``), with ``--plot`` the figures of
 :func:`bwim.plots.plot_record`, and last ``summary.json`` (:mod:`bwim.outputs`: a rerun
-removes the previous run's files first, each file is written atomically).
+removes the previous run's files first, each file is written atomically).  A traffic problem
+(``[traffic]``, :mod:`bwim.traffic`) is streamed to disk: ``measurements.csv``, ``truth.csv``
+(``t`` and the noise-free ``M_j``), ``vehicles.csv`` (one row a vehicle) and ``summary.json``.
 """
 from __future__ import annotations
 
@@ -16,7 +18,8 @@ import numpy as np
 from bwim.outputs import OutputFolder
 from bwim.progress import Progress
 
-OUTPUTS = ("truth.csv", "measurements.csv", "axle_forces.png", "moments.png", "summary.json")
+OUTPUTS = ("truth.csv", "measurements.csv", "vehicles.csv", "axle_forces.png", "moments.png",
+           "summary.json")
 """The files ``bwim simulate`` writes into ``--out`` (the PNGs with ``--plot``)."""
 
 
@@ -42,6 +45,8 @@ def run(args) -> int:
 
     out = OutputFolder(args.out, OUTPUTS, inputs=[args.problem])
     problem = load_problem(args.problem)
+    if problem.traffic is not None:
+        return _run_traffic(args, problem, out)
     t0 = time.perf_counter()
     record = api.simulate(problem, progress=Progress("simulate", final=True))
     run_time = time.perf_counter() - t0
@@ -89,4 +94,27 @@ def run(args) -> int:
               "model reports it unclipped", file=sys.stderr)
     print(f"wrote {out.path / 'truth.csv'}, {out.path / 'measurements.csv'}, "
           f"{out.path / 'summary.json'} ({record.n_samples} samples, {run_time:.2f} s)")
+    return 0
+
+
+def _run_traffic(args, problem, out) -> int:
+    """``bwim simulate`` of a traffic problem: streamed to disk (:func:`bwim.traffic.write_traffic_record`)."""
+    from bwim.io import write_text
+    from bwim.traffic import traffic_events, write_traffic_record
+
+    if args.plot:
+        raise ValueError("--plot: a traffic record has no figures yet; plot measurements.csv")
+    n_events = len(traffic_events(problem))          # checks before the folder is made
+    out.create()
+    with out.writing():
+        summary = write_traffic_record(problem, out.path, file=out.file,
+                                       progress=Progress("simulate", final=True))
+        summary = {"problem": str(args.problem), **summary}
+        write_text(out.file("summary.json"), json.dumps(summary, indent=2))
+    if summary["negative_axle_force"]:
+        print("warning: an axle force went negative (the wheel would leave the road); the linear "
+              "model reports it unclipped", file=sys.stderr)
+    print(f"wrote {out.path / 'measurements.csv'}, {out.path / 'truth.csv'}, "
+          f"{out.path / 'vehicles.csv'}, {out.path / 'summary.json'} ({summary['vehicles']} "
+          f"vehicles in {n_events} events, {summary['samples']} samples, {summary['run_time_s']:.2f} s)")
     return 0
