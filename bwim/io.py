@@ -227,3 +227,60 @@ def write_csv(path, columns: dict) -> None:
     data = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
     with replacing(path) as tmp:
         np.savetxt(tmp, data, delimiter=",", header=",".join(names), comments="", fmt="%.17g")
+
+
+def iter_measurements(path, chunk_rows: int = 50_000):
+    """Read a measurements file ``t, M_1..M_k`` chunk by chunk without loading it whole.
+
+    Yields ``(t, moments)``: ``t`` (n,) [s] and ``moments`` (n, k) [N m], at most ``chunk_rows``
+    rows each, in file order; the header is read once.  Checks as :func:`read_measurements`
+    does, chunk by chunk (columns ``t`` and ``M_1..M_k``, a number in every cell, finite values,
+    ``t`` strictly increasing across chunks too); a ValueError naming the file and the line.
+    """
+    import itertools
+
+    what = "measurements file"
+    path = Path(path)
+    label = f"{what} {shorten(str(path))}"
+    check_input_file(path, label)
+    if int(chunk_rows) != chunk_rows or chunk_rows < 1:
+        raise ValueError(f"chunk_rows must be a positive integer, got {shown(chunk_rows)}")
+    with path.open(newline="", encoding="utf-8-sig") as fh:
+        first = fh.readline()
+        header = [c.strip() for c in next(csv.reader([first]), [])]
+        if header and header[0].startswith("#"):
+            header[0] = header[0].lstrip("#").strip()
+        if not header or not any(header):
+            raise ValueError(f"{label} is empty")
+        cols = {h: None for h in header}
+        if "t" not in cols:
+            raise ValueError(f"{label}: missing column 't' (expected t, M_1..M_k; found: "
+                             f"{shorten(', '.join(header))})")
+        names = numbered_columns(cols, "M_", path, what)
+        use = [header.index("t")] + [header.index(n) for n in names]
+        line, last_t = 2, None
+        while True:
+            lines = list(itertools.islice(fh, chunk_rows))
+            while lines and not lines[-1].strip():
+                lines.pop()                          # trailing blank lines
+            if not lines:
+                return
+            try:
+                data = np.loadtxt(lines, delimiter=",", ndmin=2, usecols=use)
+            except ValueError as exc:
+                raise ValueError(f"{label}: lines {line}..{line + len(lines) - 1}: "
+                                 f"{shorten(str(exc))}") from None
+            bad = ~np.isfinite(data)
+            if bad.any():
+                r, c = np.argwhere(bad)[0]
+                raise ValueError(f"{label}: line {line + r}: column {(['t'] + names)[c]!r} is not finite")
+            t = data[:, 0]
+            steps = np.diff(t if last_t is None else np.concatenate([[last_t], t]))
+            if np.any(steps <= 0):
+                i = int(np.flatnonzero(steps <= 0)[0])
+                at = line + i - (0 if last_t is None else 1)
+                raise ValueError(f"{label}: column 't' must increase strictly, but line {at + 1} "
+                                 f"does not")
+            yield t, data[:, 1:]
+            last_t = float(t[-1])
+            line += len(lines)
