@@ -238,8 +238,8 @@ def _check_steps(t, prev, dt):
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         before = (t[i] if prev is None else (prev if i == 0 else t[i - 1]))
-        raise ValueError(f"events: the record's sample interval changes at t = {before!r} s "
-                         f"(a step of {steps[i]!r} s, the record's is {dt!r} s): a gap or a "
+        raise ValueError(f"events: the record's sample interval changes at t = {float(before):.6g} s "
+                         f"(a step of {float(steps[i]):.6g} s, the record's is {dt:.6g} s): a gap or a "
                          f"non-uniform step; split the record there")
 
 
@@ -404,11 +404,11 @@ def find_events(record, settings: EventSettings | None = None, chunk_rows: int =
             o[5] = o[5] | r[5]
         else:
             merged.append([s, e, r[2].copy(), r[3], r[4], r[5].copy()])
-    events = tuple(Event(index=i + 1, start=t0 + s * dt, end=t0 + e * dt, start_sample=int(s),
-                         end_sample=int(e), peak=tuple(float(x) for x in pk),
-                         peak_time=t0 + at * dt, sensors=tuple(int(j) for j in np.flatnonzero(on)))
+    events = tuple(Event(index=i + 1, start=float(t0 + s * dt), end=float(t0 + e * dt),
+                         start_sample=int(s), end_sample=int(e), peak=tuple(float(x) for x in pk),
+                         peak_time=float(t0 + at * dt), sensors=tuple(int(j) for j in np.flatnonzero(on)))
                    for i, (s, e, pk, _, at, on) in enumerate(merged))
     return Detection(events=events, noise_sigma=tuple(float(x) for x in sigma),
                      thresholds=tuple(float(x) for x in settings.on * scale),
-                     sampling_rate=fs, t0=t0, n_samples=n, baseline_times=times,
+                     sampling_rate=float(fs), t0=float(t0), n_samples=int(n), baseline_times=times,
                      baseline_values=values, baseline_slopes=end_slopes, settings=settings)
