@@ -5,9 +5,10 @@ a record of any length, read in chunks (a measurements file through
 :func:`bwim.io.iter_measurements`, never loaded whole), in two passes:
 
 1. **Baseline and noise** over fixed blocks of ``block`` seconds of samples (independent of the
-   reading chunks).  In each block and gauge: a drift slope, the median of the slopes between
-   samples half a block apart, and a level at the block's centre, the median of the samples
-   with that slope removed; then each block takes the median of its 2K+1 neighbours' slopes and
+   reading chunks).  In each block and gauge: a drift slope, the mode of the slopes between
+   samples half a block apart, and a level at the block's centre, the mode of the samples with
+   that slope removed; both again from the quiet samples (within 3 noise sigma of that line)
+   only (:func:`_block_line`); then each block takes the median of its 2K+1 neighbours' slopes and
    of their levels carried to its centre along that slope (robust to blocks full of traffic;
    at the ends the 2K+1 blocks are the first or last ones).
    The baseline is the straight lines through those centre values (extended at the ends along
@@ -198,26 +199,43 @@ QUIET = 3.0
 iteration is their median."""
 
 
+def _densest(values: np.ndarray, width: float) -> float:
+    """The median of the most populated window of ``width`` among ``values`` (a mode: quiet
+    samples crowd around the baseline, a vehicle's spread over its whole range)."""
+    v = np.sort(values)
+    counts = np.searchsorted(v, v + width, side="right") - np.arange(v.size)
+    i = int(np.argmax(counts))
+    return float(np.median(v[i:i + counts[i]]))
+
+
 def _block_line(t: np.ndarray, z: np.ndarray, sigma: np.ndarray, iterations: int = 3):
-    """Centre time, slope (k,) and level (k,) of one block: medians of the slopes between
-    samples half a block apart and of the samples less the slope, then again over the quiet
-    samples only (within :data:`QUIET` sigma of the line): a vehicle's samples do not bias it.
-    Each step shifts by exactly d and c + d t_c when c + d t is added to the record."""
+    """Centre time, slope (k,) and level (k,) of one block.
+
+    The slope is first the mode (:func:`_densest`) of the slopes between samples half a block
+    apart, the level the mode (window 2 sigma) of the samples less the slope, then both again
+    over the quiet samples only (within :data:`QUIET` sigma of the line; the median of their
+    slopes and of them): a block busy with traffic does not lift it.  Each step shifts by
+    exactly d and c + d t_c when c + d t is added to the record."""
     n, k = z.shape
     tc = float(np.median(t))
     h = n // 2
-    quiet = np.ones((n, k), dtype=bool)
     slope, level = np.zeros(k), np.zeros(k)
+    dt_pairs = (t[h:2 * h] - t[:h]) if h >= 1 else None
+    for j in range(k):
+        if h >= 1:          # quiet pairs' slopes crowd within sqrt(2) sigma / dt of the drift
+            slope[j] = _densest((z[h:2 * h, j] - z[:h, j]) / dt_pairs,
+                                2.0 * math.sqrt(2.0) * sigma[j] / float(np.median(dt_pairs)))
+        level[j] = _densest(z[:, j] - slope[j] * (t - tc), 2.0 * sigma[j])
     for _ in range(iterations):
+        r = z - level[None, :] - slope[None, :] * (t - tc)[:, None]
+        quiet = np.abs(r) <= QUIET * sigma[None, :]
         for j in range(k):
             if h >= 1:
                 ok = quiet[:h, j] & quiet[h:2 * h, j]
                 if ok.any():
-                    slope[j] = np.median((z[h:2 * h, j] - z[:h, j])[ok] / (t[h:2 * h] - t[:h])[ok])
+                    slope[j] = np.median((z[h:2 * h, j] - z[:h, j])[ok] / dt_pairs[ok])
             q = quiet[:, j] if quiet[:, j].any() else np.ones(n, dtype=bool)
             level[j] = np.median(z[q, j] - slope[j] * (t[q] - tc))
-        r = z - level[None, :] - slope[None, :] * (t - tc)[:, None]
-        quiet = np.abs(r) <= QUIET * sigma[None, :]
     return tc, slope, level
 
 
