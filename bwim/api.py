@@ -57,6 +57,9 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
     a bound, <= 0 or implausible, a fit far off, no signal, lambda at an end of its grid, a record
     too sparse; empty when nothing is wrong.
     """
+    if problem.traffic is not None:
+        raise ValueError("identify: a [traffic] problem is a record of many vehicles; find its "
+                         "events with bwim.find_events and weigh each as its own problem")
     if progress is not None:
         from bwim.progress import reporting
 

@@ -23,6 +23,9 @@ event by event:
   ``default_rng(noise_seed)`` row by row, so a record written in chunks
   (:func:`write_traffic_record`) has the same noise as one built in memory (:func:`simulate_traffic`).
 
+The events run through the cached CasADi graph of :mod:`bwim.model.interaction` (its chunk
+Function, from the carried state); ``simulation.backend`` is not used here.
+
 The truth of a traffic record is a table of vehicles (:class:`TrafficVehicle`,
 :func:`write_vehicles` / :func:`read_vehicles`: ``vehicles.csv``) and the noise-free moments.
 """

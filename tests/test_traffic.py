@@ -231,3 +231,13 @@ noise_level = 0.02
     assert "2 vehicles in 2 events" in res.stdout
     assert len(read_vehicles(out / "vehicles.csv")) == 2
     assert len((out / "measurements.csv").read_text().splitlines()) == 1 + 1601
+
+
+def test_identify_refuses_a_traffic_problem(mixed):
+    import bwim
+
+    record = simulate_traffic(replace(mixed, traffic=replace(mixed.traffic, duration=5.0),
+                                      passages=mixed.passages[:1]))
+    with pytest.raises(ValueError, match=r"identify: a \[traffic\] problem"):
+        bwim.identify(replace(mixed, traffic=replace(mixed.traffic, duration=5.0),
+                              passages=mixed.passages[:1]), record)
