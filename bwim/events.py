@@ -18,8 +18,10 @@ a record of any length, read in chunks (a measurements file through
    :func:`bwim.trust.noise_sigma` (1.4826 MAD of the second differences / sqrt 6, blind to
    offset, drift and the slow vehicle signal) per block, then the median over blocks.
 2. **Detection.** The baseline-removed moments are smoothed by a centred moving average of
-   ``smoothing`` seconds (m samples: noise sigma / sqrt(m)); the statistic is the largest
-   ``|smoothed| / (sigma_j / sqrt(m))`` over the gauges.  Hysteresis: an event is a run of
+   ``smoothing`` seconds (m samples: the noise's sigma falls to sigma / sqrt(m), the bridge's
+   free vibration to a few per cent); the statistic is the largest ``|smoothed| / sigma_j``
+   over the gauges, in units of the raw noise sigma, so that neither the noise nor a baseline
+   error of a fraction of sigma reaches the thresholds.  Hysteresis: an event is a run of
    samples with statistic >= ``off`` that reaches ``on`` somewhere; runs shorter than
    ``min_duration`` are dropped, the others padded by ``padding`` on both sides and merged when
    they overlap or are less than ``merge_gap`` apart (two vehicles on the bridge at once, or one
@@ -54,11 +56,14 @@ class EventSettings:
     smoothing : moving-average length [s] of the detection statistic: long against the
         bridge's periods (a 0.5 s mean passes 5 % of a 5.7 Hz free vibration) and short against
         a crossing.
-    on, off : hysteresis thresholds in multiples of the smoothed noise sigma (on > off).
+    on, off : hysteresis thresholds of the smoothed moment in multiples of the (raw) noise
+        sigma (on > off); with the default smoothing at 200 Hz the smoothed noise's sigma is
+        sigma / 10, so ``on`` is 20 of its sigmas.
     padding : added before and after each event [s].
     min_duration : shortest run kept [s] (before padding).
-    merge_gap : events closer than this after padding are merged [s] (the bridge's free
-        vibration after a vehicle can rise above ``on`` again just after its event).
+    merge_gap : events closer than this after padding are merged [s].  With the defaults,
+        vehicles whose times on the bridge are less than about 2 padding + smoothing = 1.5 s
+        apart are one event.
     relative_floor : the noise sigma used is at least this fraction of the largest
         baseline-removed moment (a noise-free record would otherwise have sigma ~ 0).
     """
@@ -66,11 +71,11 @@ class EventSettings:
     block: float = 20.0
     neighbours: int = 2
     smoothing: float = 0.5
-    on: float = 6.0
-    off: float = 3.0
+    on: float = 2.0
+    off: float = 1.0
     padding: float = 0.5
     min_duration: float = 0.1
-    merge_gap: float = 1.0
+    merge_gap: float = 0.0
     relative_floor: float = 1e-4
 
     def __post_init__(self):
@@ -340,7 +345,7 @@ def find_events(record, settings: EventSettings | None = None, chunk_rows: int =
     m = max(1, round(settings.smoothing * fs))
     m += (m + 1) % 2                                   # odd: centred
     h = m // 2
-    scale = sigma / math.sqrt(m)                       # the smoothed noise's sigma
+    scale = sigma                                      # thresholds in raw noise sigmas
     runs = []                                          # (start, end, peak, stat, stat_at, sensors)
     open_run = None
     buf = None                                         # raw residual rows not yet smoothed (+2h)
