@@ -435,3 +435,44 @@ def find_events(record, settings: EventSettings | None = None, chunk_rows: int =
                      thresholds=tuple(float(x) for x in settings.on * scale),
                      sampling_rate=float(fs), t0=float(t0), n_samples=int(n), baseline_times=times,
                      baseline_values=values, baseline_slopes=end_slopes, settings=settings)
+
+
+def event_records(record, detection: Detection, chunk_rows: int = 50_000,
+                  remove_baseline: bool = True, sensor_positions=None):
+    """The samples of each event, one pass over the record: yields ``(event, Record)``.
+
+    Each :class:`~bwim.record.Record` holds the event's samples (``start_sample`` ..
+    ``end_sample``) with, by default, the detection's baseline removed from the moments [N m];
+    ``sensor_positions`` [m] if given (a file does not say where its gauges are), else NaN.
+    ``record`` is what :func:`find_events` read (a Record or a measurements file); memory: one
+    chunk and one event.
+    """
+    from bwim.record import Record
+
+    chunks = _source(record, int(chunk_rows))
+    events = list(detection.events)
+    pending, pos = 0, 0
+    parts_t, parts_z = [], []
+    for t, z in chunks():
+        n = t.size
+        while pending < len(events):
+            ev = events[pending]
+            a, b = max(ev.start_sample, pos), min(ev.end_sample + 1, pos + n)
+            if a < b:
+                parts_t.append(t[a - pos:b - pos])
+                parts_z.append(z[a - pos:b - pos])
+            if ev.end_sample + 1 > pos + n:
+                break                                      # the event goes on in the next chunk
+            tt, zz = np.concatenate(parts_t), np.vstack(parts_z)
+            if remove_baseline:
+                zz = zz - detection.baseline(tt)
+            k = zz.shape[1]
+            sensors = (np.full(k, np.nan) if sensor_positions is None
+                       else np.asarray(sensor_positions, dtype=float))
+            yield ev, Record(t=tt, measured_moments=zz, sensor_positions=sensors,
+                             info={"event": ev.index})
+            parts_t, parts_z = [], []
+            pending += 1
+        pos += n
+        if pending == len(events):
+            return

@@ -139,3 +139,18 @@ def test_a_bad_file_is_refused_naming_the_line(tmp_path):
 def test_settings_are_validated(kw, message):
     with pytest.raises(ValueError, match=message):
         EventSettings(**kw)
+
+
+def test_event_records_are_the_events_samples_less_the_baseline(record, found, tmp_path):
+    from bwim.events import event_records
+
+    path = tmp_path / "m.csv"
+    write_csv(path, {"t": record.t, **{f"M_{j + 1}": record.measured_moments[:, j] for j in range(3)}})
+    got = list(event_records(path, found, chunk_rows=1234, sensor_positions=[7.5, 15.0, 22.5]))
+    assert [e for e, _ in got] == list(found.events)
+    for e, r in got:
+        sl = slice(e.start_sample, e.end_sample + 1)
+        np.testing.assert_array_equal(r.t, record.t[sl])
+        np.testing.assert_allclose(r.measured_moments,
+                                   record.measured_moments[sl] - found.baseline(record.t[sl]), rtol=0, atol=1e-6)
+        assert tuple(r.sensor_positions) == (7.5, 15.0, 22.5)

@@ -241,3 +241,14 @@ def test_identify_refuses_a_traffic_problem(mixed):
     with pytest.raises(ValueError, match=r"identify: a \[traffic\] problem"):
         bwim.identify(replace(mixed, traffic=replace(mixed.traffic, duration=5.0),
                               passages=mixed.passages[:1]), record)
+
+
+@pytest.mark.parametrize("entry, windows", [(2.215, [(100, 443), (443, 802)]),    # touching
+                                            (2.22, [(100, 443), (444, 803)]),     # next sample
+                                            (2.21, [(100, 801)])])                # overlapping
+def test_events_that_touch_or_follow_at_once_carry_the_bridge_exactly(entry, windows):
+    p = traffic([veh("two_axle", 20.0, entry_time=0.5), veh("three_axle_rigid", 20.0, entry_time=entry)],
+                duration=6.0)
+    assert [(e.start_sample, e.end_sample) for e in traffic_events(p)] == windows
+    t, m = one_crossing(p, p.passages)
+    assert np.max(np.abs(at_samples(simulate_traffic(p), t) - m)) < 1e-10 * np.max(np.abs(m))
