@@ -38,7 +38,7 @@ table as in a study's ``[random]``: uniform, loguniform, normal, integers, choic
 ``[[traffic.population.vehicles]]`` with ``file`` and ``share`` (relative frequency).  Drawn
 vehicles arrive until the next would not leave the bridge before the record ends.  Every
 vehicle must have left the bridge by ``duration``.  The passages are every vehicle of the
-record in order of entry; :attr:`Problem.traffic` holds the rest.
+record in order of entry; :attr:`Problem.traffic_record` holds the rest.
 """
 from __future__ import annotations
 
@@ -342,7 +342,7 @@ class Problem:
     simulation: SimulationSettings = SimulationSettings()
     identification: IdentificationSettings = IdentificationSettings()
     source: Path | None = None
-    traffic: TrafficSettings | None = None
+    traffic_record: TrafficSettings | None = None
 
     def __post_init__(self):
         pos = check_finite_array("sensors.positions", self.sensor_positions)
@@ -363,8 +363,8 @@ class Problem:
                              f"{' and '.join(kinds)} ({[p.kind for p in passages]})")
         if kinds == ["forces"] and len(passages) > 1:
             raise ValueError(f"passages: prescribed forces cross as one passage, got {len(passages)}")
-        if self.traffic is not None:
-            self.traffic.check(self.passages, self.bridge.span)
+        if self.traffic_record is not None:
+            self.traffic_record.check(self.passages, self.bridge.span)
 
     @property
     def crosses(self) -> str:
@@ -504,7 +504,7 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     _no_leftovers(data, "problem file top level")
     return Problem(bridge=bridge, sensor_positions=sensors, passages=passages, road=road,
                    measurement=measurement, simulation=simulation, identification=identification,
-                   source=source, traffic=traffic)
+                   source=source, traffic_record=traffic)
 
 
 def _vehicle_table(v: dict, data: dict, source: Path | None) -> Passage:

@@ -161,7 +161,7 @@ class TrafficEvent:
 def n_record_samples(problem: Problem) -> int:
     """Samples of the traffic record: t_n = n / fs for n = 0 .. ceil(duration fs)."""
     fs = problem.measurement.sampling_rate
-    return math.ceil(problem.traffic.duration * fs - 1e-9) + 1
+    return math.ceil(problem.traffic_record.duration * fs - 1e-9) + 1
 
 
 def traffic_events(problem: Problem) -> tuple[TrafficEvent, ...]:
@@ -171,7 +171,7 @@ def traffic_events(problem: Problem) -> tuple[TrafficEvent, ...]:
     _check_traffic(problem)
     fs = problem.measurement.sampling_rate
     span = problem.bridge.span
-    approach = problem.traffic.approach
+    approach = problem.traffic_record.approach
     windows = []
     for j, p in enumerate(problem.passages):
         s = math.floor((p.entry_time - approach) * fs + 1e-9)
@@ -202,7 +202,7 @@ def traffic_vehicles(problem: Problem, events=None) -> tuple[TrafficVehicle, ...
 
 
 def _check_traffic(problem: Problem) -> None:
-    if problem.traffic is None:
+    if problem.traffic_record is None:
         raise ValueError("traffic: the problem has no [traffic] table")
 
 
@@ -249,7 +249,8 @@ def _event_run(problem: Problem, event: TrafficEvent, road, bridge_state, beam):
                                         crossing_graph, crossing_grid, run_in_chunks, time_grid)
     from bwim.sizes import check_simulation
 
-    sub = replace(problem, passages=tuple(problem.passages[j] for j in event.passages), traffic=None)
+    sub = replace(problem, passages=tuple(problem.passages[j] for j in event.passages),
+                  traffic_record=None)
     base = time_grid(sub)
     fs = problem.measurement.sampling_rate
     n_samples = event.end_sample - event.start_sample
@@ -320,7 +321,7 @@ def traffic_segments(problem: Problem, progress=None):
     events = traffic_events(problem)
     n_total = n_record_samples(problem)
     beam = beam_for(problem.bridge)
-    base = time_grid(replace(problem, passages=problem.passages[:1], traffic=None))
+    base = time_grid(replace(problem, passages=problem.passages[:1], traffic_record=None))
     free = _FreeBridge(problem, beam, base.time_step, base.substeps)
     road = _record_road(problem, events)
     k = len(problem.sensor_positions)
@@ -471,7 +472,7 @@ def write_traffic_record(problem: Problem, out_dir, truth: bool = True, progress
     vehicles = traffic_vehicles(problem, events)
     write_vehicles(path_of("vehicles.csv"), vehicles)
     return {
-        "duration_s": problem.traffic.duration,
+        "duration_s": problem.traffic_record.duration,
         "samples": n_total,
         "sampling_rate_Hz": fs,
         "vehicles": len(vehicles),

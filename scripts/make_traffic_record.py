@@ -83,7 +83,7 @@ def main(argv=None) -> int:
                       passages=passages, road=replace(base.road, profile=args.road, seed=args.seed),
                       measurement=replace(base.measurement, sampling_rate=args.rate,
                                           noise_level=args.noise, noise_seed=args.seed + 1),
-                      traffic=TrafficSettings(60.0 * args.minutes, args.approach,
+                      traffic_record=TrafficSettings(60.0 * args.minutes, args.approach,
                                               population=f"make_traffic_record seed {args.seed}"))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -42,7 +42,7 @@ def problem(vehicles, duration, road="smooth", approach=0.0):
 
 
 def crossing(p, passages, tail=0.0):
-    c = simulate_crossing(replace(p, passages=tuple(passages), traffic=None,
+    c = simulate_crossing(replace(p, passages=tuple(passages), traffic_record=None,
                                   simulation=replace(p.simulation, tail=tail)))
     idx = np.arange(0, c["grid"].n_steps + 1, c["grid"].substeps)
     return int(round(c["t"][0] * 200)), c["moments"][idx]

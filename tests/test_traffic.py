@@ -43,7 +43,7 @@ def veh(name, speed, **timing):
 
 def one_crossing(problem, passages, tail=0.0):
     """The ordinary coupled crossing of ``passages`` (no traffic), sampled: (t, moments)."""
-    p = replace(problem, passages=tuple(passages), traffic=None,
+    p = replace(problem, passages=tuple(passages), traffic_record=None,
                 simulation=replace(problem.simulation, tail=tail))
     c = simulate_crossing(p)
     idx = np.arange(0, c["grid"].n_steps + 1, c["grid"].substeps)
@@ -168,7 +168,7 @@ def test_a_drawn_population_is_a_function_of_its_seed_and_fits_the_record():
                      {"file": "vehicles/three_s_two.toml", "share": 1.0}]}}
     p1, p2 = problem_from_dict(data, source=SOURCE), problem_from_dict(data, source=SOURCE)
     assert p1.passages == p2.passages and len(p1.passages) > 5
-    assert p1.traffic.population == "population seed 5"
+    assert p1.traffic_record.population == "population seed 5"
     gaps = np.diff([q.entry_time for q in p1.passages])
     assert np.all(gaps >= 2.0) and all(10 <= q.speed <= 30 for q in p1.passages)
     assert max(q.entry_time + q.crossing_duration(30.0) for q in p1.passages) <= 120.0
@@ -236,10 +236,10 @@ noise_level = 0.02
 def test_identify_refuses_a_traffic_problem(mixed):
     import bwim
 
-    record = simulate_traffic(replace(mixed, traffic=replace(mixed.traffic, duration=5.0),
+    record = simulate_traffic(replace(mixed, traffic_record=replace(mixed.traffic_record, duration=5.0),
                                       passages=mixed.passages[:1]))
     with pytest.raises(ValueError, match=r"identify: a \[traffic\] problem"):
-        bwim.identify(replace(mixed, traffic=replace(mixed.traffic, duration=5.0),
+        bwim.identify(replace(mixed, traffic_record=replace(mixed.traffic_record, duration=5.0),
                               passages=mixed.passages[:1]), record)
 
 

@@ -45,7 +45,7 @@ def run(args) -> int:
 
     out = OutputFolder(args.out, OUTPUTS, inputs=[args.problem])
     problem = load_problem(args.problem)
-    if problem.traffic is not None:
+    if problem.traffic_record is not None:
         return _run_traffic(args, problem, out)
     t0 = time.perf_counter()
     record = api.simulate(problem, progress=Progress("simulate", final=True))
