@@ -31,6 +31,7 @@ MEASURED = {
 }
 STATIC_ONLY = {"static_3axle.toml", "static_5axle.toml", "event_two_trucks.toml"}
 SKIP = {"study_grid.toml", "study_population.toml"}
+SIMULATE_ONLY = {"traffic.toml"}    # a record of many vehicles: simulated, not identified
 METHODS = ("static", "dp", "dp-usc", "mhe")
 
 
@@ -46,6 +47,8 @@ def _runs():
             yield path.stem, ["simulate", str(path), "--out", "{out}/" + path.stem]
             meas, truth, extra = "{out}/" + path.stem + "/measurements.csv", "{out}/" + path.stem + "/truth.csv", []
         methods = ("static",) if path.name in STATIC_ONLY else METHODS
+        if path.name in SIMULATE_ONLY:
+            methods = ()
         for m in methods:
             argv = ["identify", str(path), "--measurements", meas, "--method", m,
                     "--out", "{out}/" + f"{path.stem}/{m}"] + extra
