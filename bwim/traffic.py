@@ -229,9 +229,7 @@ class _FreeBridge:
             ud_new = ud + h * ((1 - g) * ua + g * ua_new)
             one[:, :, col] = np.stack([u_new, ud_new, ua_new], axis=1)
         self.sample_map = np.linalg.matrix_power(one, substeps)    # (n_b, 3, 3)
-        # M = EI / sqrt(rhoA) Q_unit Phi_unit q (Eq. 3.54; no local term: no load on the span)
-        self.moment_rows = (ei / math.sqrt(rho_a)) * (
-            beam.moment_rows_unit(problem.sensor_positions) @ beam.unit_mode_shapes)
+        self.moment_rows = _moment_rows(problem, beam)
 
     def run(self, state: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """``n`` samples on from ``state`` (n_b, 3): the moments (n, k) and the last state."""
@@ -265,7 +263,7 @@ def _event_run(problem: Problem, event: TrafficEvent, road, bridge_state, beam):
     p = np.concatenate([[problem.bridge.flexural_rigidity, problem.bridge.mass_per_length],
                         CompositeVehicle([q.vehicle for q in sub.passages]).parameter_values])
     consts = graph.constants(p)
-    cmat = np.asarray(np.tile(np.asarray(consts), (1, CHUNK_STEPS)))
+    cmat = np.tile(np.asarray(consts), (1, CHUNK_STEPS))
     state0, p0, m0 = (np.asarray(o) for o in graph.initial(consts, X[:, 0], W[:, 0], v))
     n, n_b = graph.n, graph.n_b
     state0 = state0.copy()
@@ -286,6 +284,8 @@ def _event_run(problem: Problem, event: TrafficEvent, road, bridge_state, beam):
 
 
 def _moment_rows(problem, beam):
+    """M = EI / sqrt(rhoA) Q_unit Phi_unit q (Eq. 3.54): the moments of the modal state with no
+    load on the span (no local term)."""
     ei, rho_a = problem.bridge.flexural_rigidity, problem.bridge.mass_per_length
     return (ei / math.sqrt(rho_a)) * (beam.moment_rows_unit(problem.sensor_positions)
                                       @ beam.unit_mode_shapes)
