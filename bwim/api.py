@@ -20,8 +20,13 @@ def simulate(problem: Problem, progress=None) -> Record:
     """Simulate the problem's crossing and measure it (Sections 3.2.5 and 3.3).
 
     A second call with a problem of the same structure reuses the built CasADi graph.
-    ``progress(done, total)`` is called as the crossing advances, if given.
+    ``progress(done, total)`` is called as the crossing advances, if given.  A traffic problem
+    (``[traffic]``) gives the whole record, event by event (:func:`bwim.traffic.simulate_traffic`).
     """
+    if problem.traffic_record is not None:
+        from bwim.traffic import simulate_traffic
+
+        return simulate_traffic(problem, progress=progress)
     from bwim.model.interaction import simulate_crossing
     from bwim.model.measurement import measure
 
@@ -52,6 +57,9 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
     a bound, <= 0 or implausible, a fit far off, no signal, lambda at an end of its grid, a record
     too sparse; empty when nothing is wrong.
     """
+    if problem.traffic_record is not None:
+        raise ValueError("identify: a [traffic] problem is a record of many vehicles; find its "
+                         "events with bwim.find_events and weigh each as its own problem")
     if progress is not None:
         from bwim.progress import reporting
 
