@@ -12,7 +12,8 @@ This is the only module that knows the TOML keys.  A problem file has the sectio
                     entry_time and a vehicle description (``file`` or inline)
 ``[traffic]``       in place of both: a continuous record of traffic (see below)
 ``[road]``          profile ("smooth", "ISO-A".."ISO-H" or a CSV path), seed
-``[sensors]``       positions [m from the left support]
+``[sensors]``       positions [m from the left support]; optional ``axle_detectors``: those of
+                    the positions that serve as axle detectors (:mod:`bwim.axle_detection`)
 ``[measurement]``   sampling_rate [Hz], noise_level (Ep), noise_seed
 ``[simulation]``    optional: time_step [s], tail [s] of free vibration, modes_resolved
 ``[identification]`` optional estimator settings (see :class:`IdentificationSettings`)
@@ -343,6 +344,7 @@ class Problem:
     identification: IdentificationSettings = IdentificationSettings()
     source: Path | None = None
     traffic_record: TrafficSettings | None = None
+    axle_detectors: tuple[float, ...] = ()
 
     def __post_init__(self):
         pos = check_finite_array("sensors.positions", self.sensor_positions)
@@ -352,6 +354,7 @@ class Problem:
             if not 0.0 < p < self.bridge.span:
                 raise ValueError(f"sensors.positions: {p} m is outside the span (0, {self.bridge.span}) m")
         object.__setattr__(self, "sensor_positions", tuple(float(p) for p in pos))
+        object.__setattr__(self, "axle_detectors", _axle_detectors(self.axle_detectors, pos))
         passages = self.passages
         if not isinstance(passages, (tuple, list)) or not passages \
                 or not all(isinstance(p, Passage) for p in passages):
@@ -481,6 +484,7 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
 
     s = _section(data, "sensors")
     sensors = _take(s, "sensors", "positions")
+    detectors = _take(s, "sensors", "axle_detectors", ())
     _no_leftovers(s, "sensors")
 
     m = _section(data, "measurement", required=False)
@@ -504,7 +508,27 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     _no_leftovers(data, "problem file top level")
     return Problem(bridge=bridge, sensor_positions=sensors, passages=passages, road=road,
                    measurement=measurement, simulation=simulation, identification=identification,
-                   source=source, traffic_record=traffic)
+                   source=source, traffic_record=traffic, axle_detectors=detectors)
+
+
+def _axle_detectors(value, positions) -> tuple[float, ...]:
+    """``[sensors] axle_detectors``: a list of distinct sensor positions [m] (each one of
+    ``positions``), in the order given."""
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"sensors.axle_detectors must be a list of sensor positions [m], got {shown(value)}")
+    out = []
+    for d in value:
+        if isinstance(d, bool) or not isinstance(d, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(d):
+            raise ValueError(f"sensors.axle_detectors: {shown(d)} is not a finite number [m]")
+        match = np.flatnonzero(np.abs(np.asarray(positions) - d) <= 1e-9 * max(1.0, abs(d)))
+        if match.size == 0:
+            raise ValueError(f"sensors.axle_detectors: {d} m is not one of sensors.positions "
+                             f"{[float(p) for p in positions]}")
+        if float(positions[match[0]]) in out:
+            raise ValueError(f"sensors.axle_detectors: {d} m is given twice")
+        out.append(float(positions[match[0]]))
+    return tuple(out)
 
 
 def _vehicle_table(v: dict, data: dict, source: Path | None) -> Passage:
