@@ -51,7 +51,8 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
-from scipy.signal import find_peaks, savgol_coeffs
+from scipy.optimize import nnls
+from scipy.signal import find_peaks
 
 from bwim.trust import noise_sigma
 from bwim.validation import check_positive, shown
@@ -61,36 +62,36 @@ from bwim.validation import check_positive, shown
 class AxleDetectionSettings:
     """The detection's parameters (see the module docstring).
 
-    window : Savitzky-Golay window of the ordinary gauges [m of travel].
-    detector_window : the same for the axle detectors [m]; below the 1 m between a detector
-        at 1 m and its support's kink.
     min_speed, max_speed : the speed search's range [m/s].
-    speeds : points of the speed grid (geometric between the bounds).
-    threshold : smallest stack peak [noise sigma].
-    relative_threshold : smallest stack peak as a fraction of the event's highest.
+    speeds : points of the geometric speed grid before the golden-section refinement.
+    threshold : an event whose largest smoothed moment is below 3 threshold noise sigma at
+        every gauge has no vehicle.
+    relative_threshold : an axle's (smoothed) impulse must reach this fraction of the event's
+        largest.
     min_spacing : closest axles [m].
     max_spacing : larger gaps between axles separate vehicles [m].
+    max_rows : samples per gauge of the deconvolution (the event is decimated to at most this).
     """
 
-    window: float = 1.0
-    detector_window: float = 0.5
     min_speed: float = 5.0
     max_speed: float = 50.0
-    speeds: int = 241
+    speeds: int = 16
     threshold: float = 6.0
-    relative_threshold: float = 0.2
+    relative_threshold: float = 0.15
     min_spacing: float = 0.8
     max_spacing: float = 12.0
+    max_rows: int = 400
 
     def __post_init__(self):
-        for name in ("window", "detector_window", "min_speed", "max_speed", "threshold",
-                     "min_spacing", "max_spacing"):
+        for name in ("min_speed", "max_speed", "threshold", "min_spacing", "max_spacing"):
             check_positive(f"axle_detection.{name}", getattr(self, name))
         if not self.max_speed > self.min_speed:
             raise ValueError(f"axle_detection.max_speed = {self.max_speed!r} must exceed "
                              f"axle_detection.min_speed = {self.min_speed!r}")
-        if int(self.speeds) != self.speeds or self.speeds < 3:
-            raise ValueError(f"axle_detection.speeds must be an integer >= 3, got {shown(self.speeds)}")
+        for name, low in (("speeds", 3), ("max_rows", 16)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < low:
+                raise ValueError(f"axle_detection.{name} must be an integer >= {low}, got {shown(value)}")
         if not 0.0 <= self.relative_threshold < 1.0:
             raise ValueError(f"axle_detection.relative_threshold must be in [0, 1), got "
                              f"{shown(self.relative_threshold)}")
@@ -101,17 +102,19 @@ class AxleDetectionSettings:
 
 @dataclass(frozen=True)
 class DetectedVehicle:
-    """One vehicle found in an event's signals.
+    """One vehicle found in an event's signals (the joint NLP's starting point).
 
     entry_time_s : time at which the front axle is at x = 0 [s], in the record's time.
     speed_m_s : constant speed [m/s].
     axles : axle count.
     spacings_m : gap from each axle to the next, front first [m] (axles - 1 values).
-    axle_times_s : each axle's time at x = 0 [s] (the fitted T_i).
-    passage_times_s : (axles, sensors) measured passage time of each axle over each gauge [s],
-        NaN where no peak was found.
-    fit_residual_s : weighted RMS residual of the passage times about the fitted lines [s].
-    prominence : each axle's stack peak in units of the stack's white noise.
+    axle_times_s : each axle's time at x = 0 [s].
+    passage_times_s : (axles, sensors) time of each axle over each gauge [s]
+        (``T_i + x_j / v``).
+    fit_residual : RMS of the weighted residual of the event's deconvolution in units of the
+        noise (1 for a perfect static fit of white noise; the bridge's vibration and the dynamic
+        axle loads raise it).
+    axle_loads_N : each axle's impulse mass, a static-equivalent load [N] (a starting value).
     """
 
     entry_time_s: float
@@ -120,21 +123,21 @@ class DetectedVehicle:
     spacings_m: tuple[float, ...]
     axle_times_s: tuple[float, ...]
     passage_times_s: tuple[tuple[float, ...], ...]
-    fit_residual_s: float
-    prominence: tuple[float, ...]
+    fit_residual: float
+    axle_loads_N: tuple[float, ...]
 
     def __post_init__(self):
         if self.axles < 1 or len(self.spacings_m) != self.axles - 1 \
                 or len(self.axle_times_s) != self.axles or len(self.passage_times_s) != self.axles \
-                or len(self.prominence) != self.axles:
+                or len(self.axle_loads_N) != self.axles:
             raise ValueError(f"DetectedVehicle: {self.axles} axles need {self.axles - 1} spacings and "
-                             f"{self.axles} axle times, passage rows and prominences")
+                             f"{self.axles} axle times, passage rows and loads")
         check_positive("DetectedVehicle.speed_m_s", self.speed_m_s)
 
     @property
-    def min_prominence(self) -> float:
-        """The weakest axle's stack peak [noise sigma]."""
-        return float(min(self.prominence))
+    def gross_weight_N(self) -> float:
+        """Sum of :attr:`axle_loads_N` [N]."""
+        return float(sum(self.axle_loads_N))
 
 
 @dataclass(frozen=True)
@@ -163,70 +166,81 @@ class AxleDetection:
         return self.vehicles[i]
 
 
-# --------------------------------------------------------------------------- the filters
-def _odd_window(metres: float, speed: float, fs: float) -> int:
-    n = int(round(metres / speed * fs))
-    n = max(n, 5)
-    return n if n % 2 else n + 1
+# --------------------------------------------------------------------------- the deconvolution
+def _lines(x, span, positions) -> np.ndarray:
+    """Closed-form static influence lines IL_j(x) of the simply supported span [m], (n, k)."""
+    x = np.asarray(x, dtype=float)[..., None]
+    xj = np.asarray(positions, dtype=float)
+    il = np.where(x < xj, x * (span - xj) / span, xj * (span - x) / span)
+    return np.where((x >= 0) & (x <= span), il, 0.0)
 
 
-class _Filtered:
-    """h_j = -d^2 M_j/dt^2 (Savitzky-Golay) at a speed, and each gauge's white-noise level."""
+class _Deconvolution:
+    """The event's moments on a decimated grid and the non-negative impulse train at a speed."""
 
-    def __init__(self, z, sigma, fs, windows_m, speed):
-        n = z.shape[0]
-        self.h = np.zeros_like(z)
-        self.sigma_h = np.zeros(z.shape[1])
-        for j in range(z.shape[1]):
-            w = _odd_window(windows_m[j], speed, fs)
-            w = min(w, n if n % 2 else n - 1)
-            c = savgol_coeffs(w, 2, deriv=2, delta=1.0 / fs, use="conv")
-            self.h[:, j] = -np.convolve(z[:, j], c, mode="same")
-            half = w // 2
-            self.h[:half, j] = 0.0                                 # edges: no full window
-            self.h[n - half:, j] = 0.0
-            self.sigma_h[j] = sigma[j] * float(np.linalg.norm(c))
+    def __init__(self, t, z, x, span, sigma, settings):
+        step = max(1, int(math.ceil(t.size / settings.max_rows)))
+        self.t, self.z = t[::step], z[::step]
+        self.x, self.span = x, span
+        self.w = 1.0 / sigma                                       # 1/sigma_j: Eq. 3.55's B
+        self.b = (self.z * self.w).T.ravel()
+        self.dt = float(self.t[1] - self.t[0])
+        self.cache = {}
 
+    def solve(self, v: float):
+        if v in self.cache:
+            return self.cache[v]
+        grid = np.arange(self.t[0] - self.span / v, self.t[-1] + 0.5 * self.dt, self.dt)
+        # A[j n, m] = w_j IL_j(v (t_n - T_m)): unit axle passing x = 0 at T_m
+        arg = v * (self.t[:, None] - grid[None, :])
+        A = np.vstack([self.w[j] * _lines(arg, self.span, [xj])[..., 0]
+                       for j, xj in enumerate(self.x)])
+        p, r = nnls(A, self.b, maxiter=50 * grid.size)
+        out = (grid, p, float(r))
+        self.cache[v] = out
+        return out
 
-def _stack(filt: _Filtered, t, x, span, s, weights, grid):
-    """The normalised matched-filter stack S(T) on ``grid`` for slowness ``s`` (module doc, 2)."""
-    out = np.zeros(grid.size)
-    norm = 0.0
-    for j, xj in enumerate(x):
-        wj = weights[j]
-        if wj == 0:
-            continue
-        hj = filt.h[:, j]
-        a, b = (span - xj) / span, xj / span
-        out += wj * (np.interp(grid + xj * s, t, hj, left=0.0, right=0.0)
-                     - a * np.interp(grid, t, hj, left=0.0, right=0.0)
-                     - b * np.interp(grid + span * s, t, hj, left=0.0, right=0.0))
-        norm += wj ** 2 * filt.sigma_h[j] ** 2 * (1.0 + a * a + b * b)
-    return out / math.sqrt(norm) if norm > 0 else out
+    def residual(self, v: float) -> float:
+        return self.solve(v)[2]
 
 
-def _best_slowness(filt, t, x, span, weights, grid, slownesses):
-    energy = np.array([np.sum(np.maximum(_stack(filt, t, x, span, s, weights, grid), 0.0) ** 2)
-                       for s in slownesses])
-    i = int(np.argmax(energy))
-    if 0 < i < len(slownesses) - 1:                                # parabola through three
-        y0, y1, y2 = energy[i - 1:i + 2]
-        den = y0 - 2 * y1 + y2
-        if den < 0:
-            d = 0.5 * (y0 - y2) / den
-            return float(slownesses[i] + d * (slownesses[i + 1] - slownesses[i]))
-    return float(slownesses[i])
+def _best_speed(dec, lo, hi, n):
+    """The speed of least residual: a geometric grid, then golden section in the best bracket."""
+    speeds = np.geomspace(lo, hi, n)
+    res = [dec.residual(float(v)) for v in speeds]
+    i = int(np.argmin(res))
+    a, b = float(speeds[max(i - 1, 0)]), float(speeds[min(i + 1, n - 1)])
+    g = (math.sqrt(5) - 1) / 2
+    c, d = b - g * (b - a), a + g * (b - a)
+    for _ in range(14):
+        if dec.residual(c) < dec.residual(d):
+            b = d
+        else:
+            a = c
+        c, d = b - g * (b - a), a + g * (b - a)
+    return 0.5 * (a + b)
 
 
-def _peak_time(t, h, i):
-    """Parabolic refinement of the sample peak ``i`` of ``h``."""
-    if 0 < i < h.size - 1:
-        y0, y1, y2 = h[i - 1:i + 2]
-        den = y0 - 2 * y1 + y2
-        if den < 0:
-            d = float(np.clip(0.5 * (y0 - y2) / den, -0.5, 0.5))
-            return float(t[i] + d * (t[1] - t[0]))
-    return float(t[i])
+def _axles(grid, p, speed, settings):
+    """Axle times and loads from the impulse train: mass within +-min_spacing/2 of each peak of
+    the train smoothed over min_spacing/2, peaks at least min_spacing apart."""
+    dt = grid[1] - grid[0]
+    half = max(1, int(round(0.25 * settings.min_spacing / speed / dt)))
+    smooth = np.convolve(p, np.ones(2 * half + 1), mode="same")
+    if not np.any(smooth > 0):
+        return np.zeros(0), np.zeros(0)
+    height = settings.relative_threshold * float(np.max(smooth))
+    peaks, _ = find_peaks(np.r_[0.0, smooth, 0.0], height=height,
+                          distance=max(1, int(settings.min_spacing / speed / dt)))
+    peaks = peaks - 1
+    times, loads = [], []
+    for i in peaks:
+        sel = slice(max(0, i - 2 * half), i + 2 * half + 1)
+        m = float(np.sum(p[sel]))
+        if m > 0:
+            times.append(float(np.sum(p[sel] * grid[sel]) / m))
+            loads.append(m)
+    return np.array(times), np.array(loads)
 
 
 # --------------------------------------------------------------------------- the detection
@@ -272,106 +286,40 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
     empty = AxleDetection((), tuple(float(v) for v in x), tuple(detectors), tuple(float(v) for v in sig))
     if t.size < 16:
         return empty
-    fs = 1.0 / float(np.median(np.diff(t)))
-    windows = np.array([settings.detector_window if j in detectors else settings.window
-                        for j in range(x.size)])
-    slownesses = 1.0 / np.geomspace(settings.max_speed, settings.min_speed, int(settings.speeds))
-
-    def search(filt, grid):
-        w = 1.0 / filt.sigma_h ** 2
-        return _best_slowness(filt, t, x, span, w, grid, slownesses)
-
-    # speed of the whole event: first at a mid speed, then with the filters at the found one
-    speed = math.sqrt(settings.min_speed * settings.max_speed)
-    for _ in range(2):
-        filt = _Filtered(z, sig, fs, windows, speed)
-        speed = 1.0 / search(filt, t)
-    weights = 1.0 / filt.sigma_h ** 2
-    S = _stack(filt, t, x, span, 1.0 / speed, weights, t)
-    peaks = _peaks(S, fs, speed, settings)
-    if peaks.size == 0:
+    # significance: the largest moment must stand out of the noise at some gauge
+    snr = float(np.max(np.abs(_moving_mean(z, 9)) / sig[None, :]))
+    if snr < settings.threshold * 3:
         return empty
-    # vehicles: split where axles are further apart than max_spacing
-    groups = np.split(peaks, np.flatnonzero(np.diff(t[peaks]) * speed > settings.max_spacing) + 1)
+    dec = _Deconvolution(t, z, x, span, sig, settings)
+    speed = _best_speed(dec, settings.min_speed, settings.max_speed, int(settings.speeds))
+    grid, p, r = dec.solve(speed)
+    times, loads = _axles(grid, p, speed, settings)
+    if times.size == 0:
+        return empty
+    groups = np.split(np.arange(times.size),
+                      np.flatnonzero(np.diff(times) * speed > settings.max_spacing) + 1)
     vehicles, dropped = [], 0
+    noise_rms = float(math.sqrt(dec.b.size))                        # residual of pure noise, w = 1/sigma
     for g in groups:
-        lo, hi = t[g[0]] - settings.max_spacing / speed / 2, t[g[-1]] + settings.max_spacing / speed / 2
-        inside = (t >= lo) & (t <= hi)
-        v = speed
-        for _ in range(2):
-            fv = _Filtered(z, sig, fs, windows, v)
-            v = 1.0 / search(fv, t[inside])
-        wv = 1.0 / fv.sigma_h ** 2
-        Sv = _stack(fv, t, x, span, 1.0 / v, wv, t)
-        pv = _peaks(Sv, fs, v, settings, mask=inside, reference=float(np.max(S[g])))
-        if pv.size < 2:
-            dropped += int(pv.size)
+        if g.size < 2:
+            dropped += int(g.size)
             continue
-        vehicles.append(_fit_vehicle(t, x, fv, wv, Sv, pv, v, windows, settings))
-    return AxleDetection(tuple(sorted(vehicles, key=lambda q: q.entry_time_s)), empty.sensor_positions,
-                         empty.detectors, empty.noise_sigma, dropped_peaks=dropped)
+        Ti = times[g]
+        pt = Ti[:, None] + x[None, :] / speed
+        vehicles.append(DetectedVehicle(
+            entry_time_s=float(Ti[0]), speed_m_s=float(speed), axles=int(g.size),
+            spacings_m=tuple(float(d) for d in np.diff(Ti) * speed),
+            axle_times_s=tuple(float(q) for q in Ti),
+            passage_times_s=tuple(tuple(float(q) for q in row) for row in pt),
+            fit_residual=float(r / noise_rms),
+            axle_loads_N=tuple(float(q) for q in loads[g])))
+    return AxleDetection(tuple(vehicles), empty.sensor_positions, empty.detectors,
+                         empty.noise_sigma, dropped_peaks=dropped)
 
 
-def _peaks(S, fs, speed, settings, mask=None, reference=None):
-    top = float(np.max(S)) if reference is None else reference
-    height = max(settings.threshold, settings.relative_threshold * top)
-    distance = max(1, int(settings.min_spacing / speed * fs))
-    p, _ = find_peaks(S, height=height, distance=distance)
-    if mask is not None:
-        p = p[mask[p]]
-    return p
-
-
-def _fit_vehicle(t, x, filt, weights, S, peaks, speed, windows, settings) -> DetectedVehicle:
-    """Passage times near the stack's axle times, then the weighted line fit (module doc, 4)."""
-    s = 1.0 / speed
-    fs = 1.0 / (t[1] - t[0])
-    n_ax, k = peaks.size, x.size
-    T0 = np.array([_peak_time(t, S, int(i)) for i in peaks])
-    times = np.full((n_ax, k), np.nan)
-    for i in range(n_ax):
-        for j in range(k):
-            h = filt.h[:, j]
-            c = T0[i] + x[j] * s
-            half = max(0.5 * windows[j] * s, 1.5 / fs)
-            sel = np.flatnonzero(np.abs(t - c) <= half)
-            if sel.size < 3:
-                continue
-            m = int(sel[np.argmax(h[sel])])
-            if m in (sel[0], sel[-1]) or h[m] < 3.0 * filt.sigma_h[j]:
-                continue                                           # no local peak here
-            times[i, j] = _peak_time(t, h, m)
-    ok = np.isfinite(times)
-    # unknowns: T_1..T_n, s; rows t_ij = T_i + s x_j with weight sqrt(w_j)
-    rows, rhs, wts = [], [], []
-    for i, j in zip(*np.nonzero(ok)):
-        r = np.zeros(n_ax + 1)
-        r[i], r[-1] = 1.0, x[j]
-        rows.append(r)
-        rhs.append(times[i, j])
-        wts.append(math.sqrt(weights[j]))
-    A, b, w = np.array(rows), np.array(rhs), np.array(wts)
-    enough = A.shape[0] > n_ax + 1 and np.all(ok.sum(axis=1) >= 1) \
-        and np.linalg.matrix_rank(A) == n_ax + 1
-    if enough:
-        sol, *_ = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)
-        if sol[-1] > 0:
-            Ti, s = sol[:-1], float(sol[-1])
-            res = (A @ sol - b) * w
-            rms = float(math.sqrt(np.sum(res ** 2) / np.sum(w ** 2)))
-        else:
-            enough = False
-    if not enough:                                                 # the stack's own times
-        Ti, rms = T0, float("nan")
-    order = np.argsort(Ti)
-    Ti, times = Ti[order], times[order]
-    prom = S[peaks][order] if S is not None else np.full(n_ax, np.nan)
-    v = 1.0 / s
-    return DetectedVehicle(entry_time_s=float(Ti[0]), speed_m_s=float(v), axles=int(n_ax),
-                           spacings_m=tuple(float(d) for d in np.diff(Ti) * v),
-                           axle_times_s=tuple(float(q) for q in Ti),
-                           passage_times_s=tuple(tuple(float(q) for q in row) for row in times),
-                           fit_residual_s=rms, prominence=tuple(float(q) for q in prom))
+def _moving_mean(z, m):
+    k = np.ones(m) / m
+    return np.column_stack([np.convolve(z[:, j], k, mode="same") for j in range(z.shape[1])])
 
 
 def detect_record(record, detection, span: float, sensor_positions, axle_detectors=(),
