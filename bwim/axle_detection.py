@@ -12,38 +12,41 @@ plus the smooth part (bridge vibration, dynamic axle loads).  The section's kink
 ``-P v`` at every section, is the feature; gauges near the supports (axle detectors, e.g. 1 m
 and L - 1 m) have small moments, hence small noise (Ep std(M_j)) and sharp kinks.
 
+Why not the second derivative alone.  The filtered ``-d^2 M_j/dt^2`` (Savitzky-Golay, a 1 m
+window) was tried first: on the simulated records the bridge's vibration (modes 2 and up, ~20-50
+Hz, amplified by omega^2) is several times the kinks' peaks at the quarter points, and even at
+detectors at 1 m; the peaks did not give the axles.  The detector therefore uses the matched
+filter in its least-squares form: the whole single-axle response, not its second derivative.
+
 Method (per event, a :class:`~bwim.record.Record` with the baseline removed, e.g. from
 :func:`bwim.events.event_records`):
 
-1. ``h_j = -d^2 M_j / dt^2`` by a Savitzky-Golay filter (quadratic; Savitzky & Golay 1964) whose
-   window spans ``window`` metres of travel (``detector_window`` for axle detectors) at the
-   current speed; its white-noise level ``sigma_hj = sigma_j ||c||`` from the gauge's noise
-   :func:`bwim.trust.noise_sigma` and the filter's coefficients ``c``.
-2. **Speed** by delay-and-sum (a matched filter over the gauges): with slowness ``s = 1/v``, the
-   stack ``S(T) = sum_j w_j [h_j(T + x_j s) - (L - x_j)/L h_j(T) - x_j/L h_j(T + L s)]`` with
-   ``w_j = 1/sigma_hj^2``, normalised to unit noise, peaks at each axle's ``T``; ``s`` maximises
-   the energy of its positive part on a grid of speeds (``min_speed`` .. ``max_speed``), refined
-   by a parabola.  The filters are rebuilt at the found speed and the search repeated once.
-3. **Axles**: the peaks of ``S`` above ``threshold`` (noise units) and above
-   ``relative_threshold`` of the highest, at least ``min_spacing`` apart.  **Vehicles**: axles
-   more than ``max_spacing`` metres apart start a new vehicle; each vehicle's speed is searched
-   again over its own window (vehicles of one event may drive at different speeds); a group of
-   one axle is no vehicle.
-4. **Passage times**: per axle and gauge the peak of ``h_j`` nearest ``T_i + x_j s`` (within half a
-   window), refined by a parabola through three samples; then per vehicle the weighted
-   least-squares line ``t_ij = T_i + s x_j`` (one slowness, one ``T_i`` per axle, weights
-   ``1/sigma_hj^2``) gives the speed, the entry time ``T_1`` and the spacings
-   ``(T_{i+1} - T_i) / s``; the weighted RMS of its residual [s] is the fit's quality.
+1. **Deconvolution at a speed.**  For a trial speed ``v`` the event is modelled as a train of
+   non-negative impulses ``p(T_m)`` on the (decimated) sample grid of the times at which an axle
+   passes x = 0: ``M_j(t_n) ~ sum_m p_m IL_j(v (t_n - T_m))`` at every gauge at once, each row
+   weighted by ``1/sigma_j`` (the gauge's white noise, :func:`bwim.trust.noise_sigma`;
+   Eq. 3.55's B), solved by non-negative least squares (Lawson & Hanson 1974).  The kinks make
+   the train sparse: one tight cluster per axle.
+2. **Speed**: the ``v`` of least residual, a geometric grid of ``speeds`` points between
+   ``min_speed`` and ``max_speed`` and a golden section in the best bracket.
+3. **Axles**: the peaks of the train smoothed over ``min_spacing / 2``, at least
+   ``min_spacing`` apart and above ``relative_threshold`` of the largest; each axle's time
+   ``T_i`` is the centre of the impulse mass within ``min_spacing / 2`` of its peak, the mass its
+   static-equivalent load.  **Vehicles**: axles more than ``max_spacing`` apart start a new
+   vehicle; a group of one axle is no vehicle.  The passage times over the gauges are
+   ``T_i + x_j / v`` and the spacings ``v (T_{i+1} - T_i)``.
+4. **Quality**: the weighted residual in noise units; an event whose smoothed moment stays below
+   ``3 threshold`` sigma at every gauge has no vehicle.
 
-Limits.  The speed is one constant speed per vehicle (no acceleration).  Two kinks closer than
-about one filter window (``window`` metres; ``detector_window`` at detectors, but at least
-five samples: ``5 v / fs`` metres) merge: with the quarter-point gauges alone tandem and tridem
-axles (1.2-1.4 m) are resolved only at low speeds or high sampling rates, and a merged group
-comes back as one axle at its centre (fewer axles, wrong spacings); axle detectors resolve
-them.  An axle lighter than ``relative_threshold`` of the heaviest, or whose kink is below
-``threshold`` times the stack's noise, is missed.  Vehicles closer than ``max_spacing`` are one
-vehicle; a vehicle with a spacing above it is split.  Two vehicles on the bridge at once are
-found when their kinks do not coincide at every gauge.  Units: SI (s, m, m/s).
+Limits.  One constant speed per event (vehicles of one event at different speeds: the speed is a
+compromise, the slower's spacings are scaled by the ratio).  The static closed-form lines of a
+simply supported span (supports with rotational stiffness or a calibrated line are not used
+here).  Axles closer than ``min_spacing`` are one axle; with the quarter-point gauges alone the
+tandems and tridems (1.2-1.4 m) are resolved only at low speed, and a merged or spurious
+cluster changes the count (the bridge's vibration and the dynamic axle loads leave small
+impulses; ``relative_threshold`` keeps most out); axle detectors resolve them.  Vehicles
+closer than ``max_spacing`` are one vehicle.  Measured errors: ``scripts/axle_detection_errors.py``.
+Units: SI (s, m, m/s, N).
 """
 from __future__ import annotations
 
