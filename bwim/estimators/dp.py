@@ -511,39 +511,135 @@ def evaluate_lambda_grid(model: StateSpaceModel, stages: Stages, moments, lams, 
             if progress:
                 report(len(points), len(lams), progress)
         return points
-    g = model.moment_scale
-    act = stages.active
-    z = np.asarray(moments, dtype=float)
-    if x0 is not None:
-        z = z - stages.simulate(np.zeros(act.shape), x0=x0)[0]
-    z = z.reshape(-1) / g
-    Phi = _stacked_by_impulse_responses(stages) / g
-    n_static = 0
-    if usc_fixed_point:
-        n_static = act.shape[1]
-        basis = _constant_basis(act)
-        B = np.stack([_flat(basis[:, :, i], act) for i in range(n_static)], axis=1)
-        U, _ = np.linalg.qr(B, mode="complete")          # [B, V_perp], orthonormal
-        PU = Phi @ U
-        Qb, _ = np.linalg.qr(PU[:, :n_static])
-        Phi = PU[:, n_static:] - Qb @ (Qb.T @ PU[:, n_static:])
-        z = z - Qb @ (Qb.T @ z)
-    Us, s, _ = np.linalg.svd(Phi, full_matrices=False)
-    gamma = Us.T @ z
-    outside = float(np.sum((z - Us @ gamma) ** 2))         # the part of Z no load can fit
-    s2 = s * s
-    n_z = z.size
-    points = []
-    for lam in lams:
-        rho = model.load_penalty(lam) / g**2
-        res = math.sqrt(float(np.sum((rho / (s2 + rho) * gamma) ** 2)) + outside) * g
-        sol = math.sqrt(float(np.sum((s / (s2 + rho) * gamma) ** 2)))
-        trace = n_static + float(np.sum(s2 / (s2 + rho)))
-        gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
-        points.append(LambdaPoint(lam, float(res), sol, trace, float(gcv)))
-        if progress:
-            report(len(points), len(lams), progress)
-    return points
+    return SpectralTikhonov(stages, model.moment_scale, usc_fixed_point).points(model, moments, lams, x0=x0,
+                                                                                 progress=progress)
+
+
+class SpectralTikhonov:
+    """One factorisation of the stacked system for every lambda: the grid's numbers and the solves.
+
+    Built once per record (:func:`evaluate_lambda_grid` describes the factorisation): the SVD of
+    ``Phi`` (plain) or, for USC, ``Phi [B, V_perp] = [Q_B, U_s] [[R_B, C], [0, S V_s^T]]`` (``Phi B =
+    Q_B R_B``, ``C = Q_B^T Phi V_perp``, ``U_s S V_s^T`` the SVD of ``Phi V_perp`` off ``Q_B``).
+    :meth:`solver` gives, for one rho, the plain Tikhonov solve ``(Phi^T Phi + rho I)^-1 Phi^T Z``
+    of any moments from the same factors (Eq. 3.74's minimiser; for USC by eliminating the ``a``
+    constant-load coordinates, an ``a x a`` Woodbury system), so the estimate at the chosen lambda
+    (:func:`updated_static_component` with it) needs no Riccati recursion.
+    """
+
+    @single_threaded
+    def __init__(self, stages: Stages, moment_scale: float, usc: bool):
+        self.stages = stages
+        self.g = float(moment_scale)
+        self.usc = bool(usc)
+        act = stages.active
+        self.Phi = _stacked_by_impulse_responses(stages) / self.g
+        Phi = self.Phi
+        self.n_static = 0
+        if usc:
+            self.n_static = a = act.shape[1]
+            basis = _constant_basis(act)
+            B = np.stack([_flat(basis[:, :, i], act) for i in range(a)], axis=1)
+            U, _ = np.linalg.qr(B, mode="complete")          # [B, V_perp], orthonormal
+            PU = Phi @ U
+            Qb, Rb = np.linalg.qr(PU[:, :a])
+            Cb = Qb.T @ PU[:, a:]
+            Phi = PU[:, a:] - Qb @ Cb
+            self.U, self.Qb, self.Rb, self.Cb = U, Qb, Rb, Cb
+        self.Us, self.s, self.Vt = np.linalg.svd(Phi, full_matrices=False)
+
+    def _reduced(self, z):
+        """The data (moments / g, stacked) as the grid's formulas see it: off ``Q_B`` for USC."""
+        if self.usc:
+            return z - self.Qb @ (self.Qb.T @ z)
+        return z
+
+    def points(self, model: StateSpaceModel, moments, lams, x0=None, progress: str | None = None):
+        """:class:`LambdaPoint` at every lambda (GCV, norms, traces from the singular values)."""
+        g, st = self.g, self.stages
+        z = np.asarray(moments, dtype=float)
+        if x0 is not None:
+            z = z - st.simulate(np.zeros(st.active.shape), x0=x0)[0]
+        z = self._reduced(z.reshape(-1) / g)
+        Us, s = self.Us, self.s
+        gamma = Us.T @ z
+        outside = float(np.sum((z - Us @ gamma) ** 2))         # the part of Z no load can fit
+        s2 = s * s
+        n_z = z.size
+        points = []
+        for lam in lams:
+            rho = model.load_penalty(lam) / g**2
+            res = math.sqrt(float(np.sum((rho / (s2 + rho) * gamma) ** 2)) + outside) * g
+            sol = math.sqrt(float(np.sum((s / (s2 + rho) * gamma) ** 2)))
+            trace = self.n_static + float(np.sum(s2 / (s2 + rho)))
+            gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
+            points.append(LambdaPoint(float(lam), float(res), sol, trace, float(gcv)))
+            if progress:
+                report(len(points), len(lams), progress)
+        return points
+
+    def solver(self, rho: float) -> "_SpectralSolve":
+        """The plain Tikhonov solve at ``rho`` [m^2] (:meth:`StateSpaceModel.load_penalty`), with
+        :meth:`TikhonovDP.solve`'s signature (for a zero initial state)."""
+        return _SpectralSolve(self, rho)
+
+
+class _SpectralSolve:
+    """``(Phi^T Phi + rho I)^-1 Phi^T Z`` from :class:`SpectralTikhonov`'s factors (one rho)."""
+
+    def __init__(self, spec: SpectralTikhonov, rho: float):
+        if not (math.isfinite(rho) and rho > 0):
+            raise ValueError(f"rho (the load penalty) must be a positive number, got {rho!r}")
+        self.spec = spec
+        self.stages = spec.stages
+        self.g = spec.g
+        self.rho = float(rho)
+        r = self._rho = self.rho / self.g**2
+        s, Vt = spec.s, spec.Vt
+        self._filter = s / (s * s + r)
+        if spec.usc:
+            # x2 (the V_perp coordinates) solves (M^T M + rho I + C^T K C) x2 = M^T y + C^T K w1 with
+            # M = U_s S V_s^T and K = rho (R_B R_B^T + rho I)^-1 (x1 eliminated); Woodbury in C.
+            a = spec.n_static
+            Rb, Cb = spec.Rb, spec.Cb
+            self._Kinv = (Rb @ Rb.T + r * np.eye(a)) / r
+            self._K = np.linalg.inv(self._Kinv)
+            self._null = Vt.shape[0] < Vt.shape[1]          # directions of x2 the data do not see
+            DC = self._dinv(Cb.T)                            # (m, a)
+            self._DC = DC
+            self._cap = np.linalg.cholesky(self._Kinv + Cb @ DC)
+            self._x1 = np.linalg.cholesky(Rb.T @ Rb + r * np.eye(a))
+
+    def _dinv(self, v):
+        """(M^T M + rho I)^-1 v: 1 / (s^2 + rho) on V_s, 1 / rho off it."""
+        Vt = self.spec.Vt
+        c = Vt @ v
+        denom = self.spec.s * self.spec.s + self._rho
+        out = Vt.T @ (c / denom.reshape((-1,) + (1,) * (c.ndim - 1)))
+        if self._null:
+            out = out + (v - Vt.T @ c) / self._rho
+        return out
+
+    @single_threaded
+    def solve(self, moments, reference=None, x0=None):
+        """As :meth:`TikhonovDP.solve` (``reference`` and ``x0`` not supported; states None)."""
+        if reference is not None or x0 is not None:
+            raise ValueError("the spectral solve takes no reference loads or initial state")
+        spec, st = self.spec, self.stages
+        y = np.asarray(moments, dtype=float).reshape(-1) / self.g
+        if spec.usc:
+            w1 = spec.Qb.T @ y
+            b = spec.Vt.T @ (spec.s * (spec.Us.T @ y)) + spec.Cb.T @ (self._K @ w1)
+            db = self._dinv(b)
+            x2 = db - self._DC @ scipy.linalg.cho_solve((self._cap, True), spec.Cb @ db)
+            x1 = scipy.linalg.cho_solve((self._x1, True), spec.Rb.T @ (w1 - spec.Cb @ x2))
+            p = spec.U @ np.concatenate([x1, x2])
+        else:
+            p = spec.Vt.T @ (self._filter * (spec.Us.T @ y))
+        loads = np.full(st.active.shape, np.nan)
+        loads[st.active] = p
+        fitted = (spec.Phi @ p).reshape(st.n_stages, st.n_outputs) * self.g
+        return loads, fitted, None
 
 
 def _stacked_by_impulse_responses(stages: Stages) -> np.ndarray:
@@ -707,13 +803,23 @@ def select_lambda(model: StateSpaceModel, stages: Stages, moments, settings: Met
     :func:`evaluate_lambda` on the whole record (USC's fixed point when ``usc_fixed_point``), the
     whole grid at once by :func:`evaluate_lambda_grid`, with the report of the choice (grid, GCV
     values, norms, traces, time)."""
+    return _select_lambda(model, stages, moments, settings, usc_fixed_point)[0]
+
+
+def _select_lambda(model, stages, moments, settings, usc_fixed_point):
+    """:func:`select_lambda` and the :class:`SpectralTikhonov` it used (None: the DP per lambda)."""
     t0 = time.perf_counter()
     rule = settings.regularization
     if not isinstance(rule, str):
-        return LambdaSelection(rule="given", chosen=float(rule), time_s=0.0)
+        return LambdaSelection(rule="given", chosen=float(rule), time_s=0.0), None
     grid = np.asarray(settings.lambda_grid, dtype=float)
-    points = evaluate_lambda_grid(model, stages, moments, grid, usc_fixed_point,
-                                  progress=f"{rule} over the lambda grid")
+    progress = f"{rule} over the lambda grid"
+    spectral = None
+    if stages.active.sum() > SPECTRAL_GRID_MAX_UNKNOWNS:
+        points = evaluate_lambda_grid(model, stages, moments, grid, usc_fixed_point, progress=progress)
+    else:
+        spectral = SpectralTikhonov(stages, model.moment_scale, usc_fixed_point)
+        points = spectral.points(model, moments, grid, progress=progress)
     if rule == "gcv":
         lam = points[int(np.argmin([p.gcv for p in points]))].lam
     else:
@@ -722,7 +828,7 @@ def select_lambda(model: StateSpaceModel, stages: Stages, moments, settings: Met
                            gcv=tuple(p.gcv for p in points),
                            residual_norms=tuple(p.residual_norm for p in points),
                            solution_norms=tuple(p.solution_norm for p in points),
-                           traces=tuple(p.trace for p in points), time_s=time.perf_counter() - t0)
+                           traces=tuple(p.trace for p in points), time_s=time.perf_counter() - t0), spectral
 
 
 @single_threaded
@@ -784,12 +890,13 @@ def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None =
     rm = record_model(problem, record, settings)
     model, stages, t, z = rm.model, rm.stages, rm.t, rm.z
     details = rm.info(settings)
-    selection = select_lambda(model, stages, z, settings, usc_fixed_point=usc)
+    selection, spectral = _select_lambda(model, stages, z, settings, usc_fixed_point=usc)
     lam = selection.chosen
 
     t_solve = time.perf_counter()
     rho = model.load_penalty(lam)
-    dp = TikhonovDP(stages, rho, model.moment_scale)
+    # the grid's factorisation solves at the chosen lambda too (the same minimiser as the DP's)
+    dp = TikhonovDP(stages, rho, model.moment_scale) if spectral is None else spectral.solver(rho)
     loads, fitted, _ = dp.solve(z)
     iterations = 1
     status = "solved"
@@ -807,6 +914,7 @@ def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None =
     solve_time = time.perf_counter() - t_solve
     weights = axle_means(loads, stages.active)
     details.update({"rho_m2": float(rho), "solve_time_s": solve_time,
+                    "solve_path": "riccati" if spectral is None else "spectral",
                     "samples_on_span": stages.active.sum(axis=0).tolist()})
     return Estimate(method="dp-usc" if usc else "dp", axle_weights=weights,
                     solver_report=SolverReport(name="dp-riccati", status=status, success=True,
