@@ -65,6 +65,7 @@ from bwim.estimators.settings import USC_ACCELERATIONS, DPSettings, MethodTwoSet
 # LAPACK directly: H_j is tiny (n_axles square) and scipy.linalg's wrappers (argument checks,
 # copies) cost more than its factorisation.
 _potrf, _potrs, _trtrs = scipy.linalg.lapack.dpotrf, scipy.linalg.lapack.dpotrs, scipy.linalg.lapack.dtrtrs
+_ormqr = scipy.linalg.lapack.dormqr
 
 
 def _cholesky(H, stage):
@@ -345,19 +346,24 @@ def updated_static_component(dp: TikhonovDP, moments, x0=None, tolerance: float 
     st = dp.stages
     z = np.asarray(moments, dtype=float)
     act = st.active
-    if initial is None:
-        loads, _, _ = dp.solve(z, x0=x0)                          # step 1
-    else:
-        loads = np.asarray(initial, dtype=float)
-    c = axle_means(loads, act)                                    # step 2
     # Steps 3-5 are affine in c: Z_s = Z_0 + sum_i c_i Z_i (Z_i the response to axle i's unit
     # load on its samples, Z_0 to X_0) and the DP is linear in the moments, so one simulation
     # and one solve per axle (and one of Z - Z_0) give every iteration's P_d and fit exactly.
     unit = [np.where(act & (np.arange(act.shape[1]) == i)[None, :], 1.0, 0.0) for i in range(act.shape[1])]
     z_unit = [st.simulate(u)[0] for u in unit]
-    solved_unit = [dp.solve(zi)[:2] for zi in z_unit]
     z_0 = st.simulate(np.zeros(act.shape), x0=x0)[0] if x0 is not None else np.zeros_like(z)
-    p_0, f_0, _ = dp.solve(z - z_0)
+    if hasattr(dp, "solve_many"):                                 # one pass for every right-hand side
+        *solved_unit, (p_0, f_0) = [sol[:2] for sol in dp.solve_many(z_unit + [z - z_0])]
+    else:
+        solved_unit = [dp.solve(zi)[:2] for zi in z_unit]
+        p_0, f_0, _ = dp.solve(z - z_0)
+    if initial is not None:
+        loads = np.asarray(initial, dtype=float)
+    elif x0 is None:
+        loads = p_0                                               # step 1: the solve of Z itself
+    else:
+        loads, _, _ = dp.solve(z, x0=x0)                          # step 1
+    c = axle_means(loads, act)                                    # step 2
     memory = act.shape[1] + 1
     hist_c, hist_f = [], []
     deltas = []
@@ -540,13 +546,32 @@ class SpectralTikhonov:
             self.n_static = a = act.shape[1]
             basis = _constant_basis(act)
             B = np.stack([_flat(basis[:, :, i], act) for i in range(a)], axis=1)
-            U, _ = np.linalg.qr(B, mode="complete")          # [B, V_perp], orthonormal
-            PU = Phi @ U
+            # [B, V_perp] as a Householder reflectors: Phi [B, V_perp] costs O(n_z n_u a), not O(n_z n_u^2)
+            self._basis = _Reflectors(B)
+            PU = self._basis.right(Phi)
             Qb, Rb = np.linalg.qr(PU[:, :a])
             Cb = Qb.T @ PU[:, a:]
             Phi = PU[:, a:] - Qb @ Cb
-            self.U, self.Qb, self.Rb, self.Cb = U, Qb, Rb, Cb
-        self.Us, self.s, self.Vt = np.linalg.svd(Phi, full_matrices=False)
+            self.Qb, self.Rb, self.Cb = Qb, Rb, Cb
+        # SVD of the (tall) system through its QR: Phi = Q_r R, R = U_r S V^T, U_s = Q_r U_r
+        self._tall = Phi.shape[0] > Phi.shape[1]
+        if self._tall:
+            self._qr = _Reflectors(Phi)
+            R = np.triu(self._qr.h[:Phi.shape[1]])
+            self.Ur, self.s, self.Vt = np.linalg.svd(R)
+        else:
+            self.Ur, self.s, self.Vt = np.linalg.svd(Phi, full_matrices=False)
+
+    def _coefficients(self, y):
+        """``U_s^T y`` and ``||(I - U_s U_s^T) y||^2`` (the part of y outside the range), for y
+        (n_z,) or (n_z, r) (then the squared norms summed over the columns)."""
+        if self._tall:
+            c = self._qr.left_t(y)
+            m = self.Ur.shape[0]
+            gamma = self.Ur.T @ c[:m]
+            return gamma, float(np.sum(c[m:] ** 2) + np.sum((c[:m] - self.Ur @ gamma) ** 2))
+        gamma = self.Ur.T @ y
+        return gamma, float(np.sum((y - self.Ur @ gamma) ** 2))
 
     def _reduced(self, z):
         """The data (moments / g, stacked) as the grid's formulas see it: off ``Q_B`` for USC."""
@@ -561,9 +586,8 @@ class SpectralTikhonov:
         if x0 is not None:
             z = z - st.simulate(np.zeros(st.active.shape), x0=x0)[0]
         z = self._reduced(z.reshape(-1) / g)
-        Us, s = self.Us, self.s
-        gamma = Us.T @ z
-        outside = float(np.sum((z - Us @ gamma) ** 2))         # the part of Z no load can fit
+        s = self.s
+        gamma, outside = self._coefficients(z)                 # outside: the part of Z no load can fit
         s2 = s * s
         n_z = z.size
         points = []
@@ -582,6 +606,34 @@ class SpectralTikhonov:
         """The plain Tikhonov solve at ``rho`` [m^2] (:meth:`StateSpaceModel.load_penalty`), with
         :meth:`TikhonovDP.solve`'s signature (for a zero initial state)."""
         return _SpectralSolve(self, rho)
+
+
+class _Reflectors:
+    """The orthogonal factor Q (m x m) of ``A = Q R`` as LAPACK's Householder reflectors (geqrf)."""
+
+    def __init__(self, A):
+        (self.h, self.tau), _ = scipy.linalg.qr(A, mode="raw")
+
+    def _apply(self, side, trans, C):
+        C = np.asarray(C, dtype=float)
+        C2 = C.reshape(C.shape[0], -1) if side == "L" else C
+        work = _ormqr(side, trans, self.h, self.tau, C2, -1)[1]
+        out, _, info = _ormqr(side, trans, self.h, self.tau, C2, max(int(work[0]), 1))
+        if info != 0:
+            raise SolveError(f"spectral grid: applying the reflectors failed (LAPACK info {info})", "lapack")
+        return out.reshape(C.shape)
+
+    def left(self, x):
+        """Q @ x."""
+        return self._apply("L", "N", x)
+
+    def left_t(self, x):
+        """Q^T @ x."""
+        return self._apply("L", "T", x)
+
+    def right(self, C):
+        """C @ Q."""
+        return self._apply("R", "N", C)
 
 
 class _SpectralSolve:
@@ -625,21 +677,30 @@ class _SpectralSolve:
         """As :meth:`TikhonovDP.solve` (``reference`` and ``x0`` not supported; states None)."""
         if reference is not None or x0 is not None:
             raise ValueError("the spectral solve takes no reference loads or initial state")
+        return self.solve_many([moments])[0]
+
+    @single_threaded
+    def solve_many(self, moments_list):
+        """:meth:`solve` for several moments (N, k) at once: a list of (loads, fitted, None)."""
         spec, st = self.spec, self.stages
-        y = np.asarray(moments, dtype=float).reshape(-1) / self.g
+        Y = np.stack([np.asarray(m, dtype=float).reshape(-1) for m in moments_list], axis=1) / self.g
         if spec.usc:
-            w1 = spec.Qb.T @ y
-            b = spec.Vt.T @ (spec.s * (spec.Us.T @ y)) + spec.Cb.T @ (self._K @ w1)
+            w1 = spec.Qb.T @ Y
+            gamma = spec._coefficients(spec._reduced(Y))[0]
+            b = spec.Vt.T @ (spec.s[:, None] * gamma) + spec.Cb.T @ (self._K @ w1)
             db = self._dinv(b)
             x2 = db - self._DC @ scipy.linalg.cho_solve((self._cap, True), spec.Cb @ db)
             x1 = scipy.linalg.cho_solve((self._x1, True), spec.Rb.T @ (w1 - spec.Cb @ x2))
-            p = spec.U @ np.concatenate([x1, x2])
+            P = spec._basis.left(np.vstack([x1, x2]))
         else:
-            p = spec.Vt.T @ (self._filter * (spec.Us.T @ y))
-        loads = np.full(st.active.shape, np.nan)
-        loads[st.active] = p
-        fitted = (spec.Phi @ p).reshape(st.n_stages, st.n_outputs) * self.g
-        return loads, fitted, None
+            P = spec.Vt.T @ (self._filter[:, None] * spec._coefficients(Y)[0])
+        fitted = (spec.Phi @ P) * self.g
+        out = []
+        for i in range(P.shape[1]):
+            loads = np.full(st.active.shape, np.nan)
+            loads[st.active] = P[:, i]
+            out.append((loads, fitted[:, i].reshape(st.n_stages, st.n_outputs), None))
+        return out
 
 
 def _stacked_by_impulse_responses(stages: Stages) -> np.ndarray:
@@ -648,20 +709,32 @@ def _stacked_by_impulse_responses(stages: Stages) -> np.ndarray:
     act = stages.active
     T = _Transition(stages.F, stages.F_blocks)
     Y = np.empty((N, k, n))                                  # Y[tau] = Q F^tau
-    Yt = stages.Q.T.copy()
-    for tau in range(N):
-        Y[tau] = Yt.T
-        Yt = T.left_t(Yt)
-    cols = np.cumsum(act.ravel()).reshape(act.shape) - 1
-    Phi = np.zeros((N, k, int(act.sum())))
-    for l in range(N):
-        idx = np.flatnonzero(act[l])
-        if idx.size == 0:
-            continue
-        c = cols[l, idx]
-        Phi[l, :, c] = stages.D[l][:, idx].T
-        if l + 1 < N:
-            Phi[l + 1:, :, c] = Y[:N - l - 1] @ stages.G[l][:, idx]
+    Y[0] = stages.Q
+    if T.blocks is None:
+        for tau in range(1, N):
+            Y[tau] = Y[tau - 1] @ stages.F
+    else:                                                    # [Y1, Y2] F = [Y1 A + Y2 C, Y1 B + Y2 D]
+        a, b, c, d = T.blocks
+        m = T.m
+        for tau in range(1, N):
+            y1, y2 = Y[tau - 1, :, :m], Y[tau - 1, :, m:]
+            Y[tau, :, :m] = a * y1 + c * y2
+            Y[tau, :, m:] = b * y1 + d * y2
+    # Y_tau G_c for every lag and unknown c in one product, then each sample's columns shifted
+    # down to start below it: Phi[j, :, c] = Y[j - l_c - 1] G_c (zero for j < l_c, D at j = l_c)
+    ls, axles = np.nonzero(act)                             # sample-major, the columns' order
+    n_u = ls.size
+    Gall = np.empty((n, n_u))
+    for l in np.unique(ls):
+        sel = ls == l
+        Gall[:, sel] = stages.G[l][:, axles[sel]]
+    YG = (Y.reshape(N * k, n) @ Gall).reshape(N, k, n_u)
+    Phi = np.zeros((N, k, n_u))
+    for l in np.unique(ls):
+        sel = np.flatnonzero(ls == l)
+        cols = slice(sel[0], sel[-1] + 1)                    # one sample's columns are adjacent
+        Phi[l + 1:, :, cols] = YG[:N - l - 1, :, cols]
+        Phi[l, :, cols] = stages.D[l][:, axles[sel]]
     return Phi.reshape(N * k, -1)
 
 
@@ -897,12 +970,13 @@ def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None =
     rho = model.load_penalty(lam)
     # the grid's factorisation solves at the chosen lambda too (the same minimiser as the DP's)
     dp = TikhonovDP(stages, rho, model.moment_scale) if spectral is None else spectral.solver(rho)
-    loads, fitted, _ = dp.solve(z)
+    if not usc:
+        loads, fitted, _ = dp.solve(z)
     iterations = 1
     status = "solved"
     report = None
     if usc:
-        loads, fitted, rep = updated_static_component(dp, z, tolerance=tol, max_iterations=max_it, initial=loads,
+        loads, fitted, rep = updated_static_component(dp, z, tolerance=tol, max_iterations=max_it,
                                                       acceleration=settings.usc_acceleration)
         iterations = rep["iterations"]
         report = USCReport(iterations=rep["iterations"], delta=rep["delta"], converged=rep["converged"],
