@@ -519,3 +519,49 @@ def test_usc_from_unit_responses_equals_the_iteration_as_drawn():
     assert rep["iterations"] == ref_it > 5
     np.testing.assert_allclose(loads[st.active], ref_loads[st.active], rtol=1e-11)
     np.testing.assert_allclose(fitted, ref_fit, rtol=1e-11, atol=1e-11 * np.abs(z).max())
+
+
+@pytest.mark.parametrize("usc", [False, True], ids=["plain", "usc"])
+@pytest.mark.parametrize("offsets, coordinates", [((0.0, 3.0), "nodal"), ((0.0, 3.0, 5.5), "modal")])
+def test_spectral_solve_equals_the_dp_and_the_dense_solution(usc, offsets, coordinates):
+    """The grid's factorisation solves plain Tikhonov at any rho (any moments) as the Riccati DP
+    does, and both as the dense normal equations (an independent formulation)."""
+    model, st, z = small_case(offsets, coordinates=coordinates)
+    spec = D.SpectralTikhonov(st, model.moment_scale, usc)
+    Phi = impulse_response_matrix(st)
+    other = st.simulate(np.where(st.active, 5e4, 0.0))[0]
+    for lam in (1e-3, 0.3, 1e2):
+        rho = model.load_penalty(lam)
+        dp, sp = D.TikhonovDP(st, rho, model.moment_scale), spec.solver(rho)
+        (a, fa, _), (b, fb, _) = dp.solve(z), sp.solve(z)
+        dense, _, _ = dense_tikhonov(Phi, z, rho, model.moment_scale)
+        scale = np.abs(dense).max()
+        np.testing.assert_allclose(b[st.active], a[st.active], atol=1e-9 * scale)
+        np.testing.assert_allclose(b[st.active], dense, atol=1e-9 * scale)
+        np.testing.assert_allclose(fb, fa, atol=1e-9 * np.abs(fa).max())
+        many = sp.solve_many([z, other])
+        np.testing.assert_allclose(many[0][0][st.active], b[st.active], atol=1e-11 * scale)
+        np.testing.assert_allclose(many[1][0][st.active], dp.solve(other)[0][st.active],
+                                   atol=1e-9 * np.abs(many[1][0][st.active]).max())
+
+
+@pytest.mark.parametrize("usc", [False, True], ids=["dp", "dp-usc"])
+def test_identify_dp_at_the_chosen_lambda_needs_no_riccati_and_equals_it(usc, monkeypatch):
+    """With lambda chosen on the spectral path, the estimate (loads, fit, USC iterations) comes from
+    the same factorisation and equals the DP path's (forced by a zero unknowns limit)."""
+    model, st, z = small_case((0.0, 3.0, 5.5))
+    prob = geometry_problem(SMALL, SENSORS, [3.0, 5.5], 15.0)
+    rec = Record(t=np.arange(100) * 0.01, measured_moments=z, sensor_positions=np.array(SENSORS))
+    grid = tuple(np.logspace(-4, 1, 7))
+    fast = D.identify_dp(prob, rec, usc=usc, regularization="gcv", lambda_grid=grid, load_position="start")
+    monkeypatch.setattr(D, "SPECTRAL_GRID_MAX_UNKNOWNS", 0)
+    ref = D.identify_dp(prob, rec, usc=usc, regularization="gcv", lambda_grid=grid, load_position="start")
+    assert fast.details["solve_path"] == "spectral" and ref.details["solve_path"] == "riccati"
+    assert fast.lambda_selection.chosen == ref.lambda_selection.chosen
+    np.testing.assert_allclose(fast.lambda_selection.gcv, ref.lambda_selection.gcv, rtol=1e-9)
+    on = np.isfinite(ref.loads)
+    np.testing.assert_array_equal(np.isfinite(fast.loads), on)
+    np.testing.assert_allclose(fast.loads[on], ref.loads[on], atol=1e-9 * np.abs(ref.loads[on]).max())
+    np.testing.assert_allclose(fast.fitted_moments, ref.fitted_moments, atol=1e-9 * np.abs(z).max())
+    if usc:
+        assert fast.usc.iterations == ref.usc.iterations and fast.usc.converged
