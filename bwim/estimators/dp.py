@@ -908,6 +908,11 @@ def _select_lambda(model, stages, moments, settings, usc_fixed_point):
 def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None = None, **options) -> Estimate:
     """Identify time-varying axle loads by DP (and USC) from a record's measured moments.
 
+    When lambda is chosen over a grid on the spectral path (:func:`evaluate_lambda_grid`), the
+    solves at the chosen lambda use the grid's factorisation (:class:`SpectralTikhonov`; the same
+    minimiser, ``details["solve_path"] == "spectral"``), otherwise the Riccati recursion
+    (:class:`TikhonovDP`, ``"riccati"``).
+
     Parameters
     ----------
     problem : Problem
