@@ -90,6 +90,8 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-dense", action="store_true", help="skip the dense solve")
     ap.add_argument("--no-previous", action="store_true", help="skip the previous path")
+    ap.add_argument("--models", default="nodal,modal,truncated",
+                    help="comma-separated subset of nodal (FE nodal), modal (FE all modes), truncated (--modes)")
     args = ap.parse_args(argv)
 
     path = Path(args.problem)
@@ -107,7 +109,12 @@ def main(argv=None):
           f"{'before [s]':>10} {'ratio':>6} {'max rel diff':>12} "
           f"{'dense build [s]':>15} {'dense solve [s]':>15} {'|DP-dense|/|dense|':>19} "
           f"{'USC load err [%]':>18} {'USC weight err [%]':>19}")
-    for modes, coords in ((0, "nodal"), (0, "modal"), (args.modes, "modal")):
+    chosen = set(args.models.split(","))
+    if not chosen <= {"nodal", "modal", "truncated"}:
+        ap.error(f"--models: nodal, modal or truncated, got {args.models!r}")
+    models = [(m, c) for key, m, c in (("nodal", 0, "nodal"), ("modal", 0, "modal"), ("truncated", args.modes, "modal"))
+              if key in chosen]
+    for modes, coords in models:
         model = model_for_problem(problem, 1.0 / args.rate, modes=modes, coordinates=coords)
         st = record_stages(problem, record, model)
         rho = model.load_penalty(args.lam)
