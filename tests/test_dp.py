@@ -553,10 +553,16 @@ def test_identify_dp_at_the_chosen_lambda_needs_no_riccati_and_equals_it(usc, mo
     prob = geometry_problem(SMALL, SENSORS, [3.0, 5.5], 15.0)
     rec = Record(t=np.arange(100) * 0.01, measured_moments=z, sensor_positions=np.array(SENSORS))
     grid = tuple(np.logspace(-4, 1, 7))
+    riccati = D.TikhonovDP
+
+    def no_riccati(*args, **kwargs):
+        raise AssertionError("the Riccati recursion ran on the spectral path")
+
+    monkeypatch.setattr(D, "TikhonovDP", no_riccati)
     fast = D.identify_dp(prob, rec, usc=usc, regularization="gcv", lambda_grid=grid, load_position="start")
+    monkeypatch.setattr(D, "TikhonovDP", riccati)
     monkeypatch.setattr(D, "SPECTRAL_GRID_MAX_UNKNOWNS", 0)
     ref = D.identify_dp(prob, rec, usc=usc, regularization="gcv", lambda_grid=grid, load_position="start")
-    assert fast.details["solve_path"] == "spectral" and ref.details["solve_path"] == "riccati"
     assert fast.lambda_selection.chosen == ref.lambda_selection.chosen
     np.testing.assert_allclose(fast.lambda_selection.gcv, ref.lambda_selection.gcv, rtol=1e-9)
     on = np.isfinite(ref.loads)

@@ -910,8 +910,7 @@ def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None =
 
     When lambda is chosen over a grid on the spectral path (:func:`evaluate_lambda_grid`), the
     solves at the chosen lambda use the grid's factorisation (:class:`SpectralTikhonov`; the same
-    minimiser, ``details["solve_path"] == "spectral"``), otherwise the Riccati recursion
-    (:class:`TikhonovDP`, ``"riccati"``).
+    minimiser), otherwise the Riccati recursion (:class:`TikhonovDP`).
 
     Parameters
     ----------
@@ -993,7 +992,6 @@ def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None =
     solve_time = time.perf_counter() - t_solve
     weights = axle_means(loads, stages.active)
     details.update({"rho_m2": float(rho), "solve_time_s": solve_time,
-                    "solve_path": "riccati" if spectral is None else "spectral",
                     "samples_on_span": stages.active.sum(axis=0).tolist()})
     return Estimate(method="dp-usc" if usc else "dp", axle_weights=weights,
                     solver_report=SolverReport(name="dp-riccati", status=status, success=True,
