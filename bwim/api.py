@@ -40,7 +40,8 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
     Parameters
     ----------
     method : "static" (Method I, Section 3.4.1), "dp" or "dp-usc" (Method II, Section 3.4.2),
-        "mhe" (moving-horizon Method II).
+        "mhe" (moving-horizon Method II), "lfm" (Method II with a learned dynamic-load prior,
+        :mod:`bwim.estimators.lfm`).
     settings : the method's settings (:class:`~bwim.estimators.settings.StaticSettings`,
         ``DPSettings`` or ``MHESettings``); default the problem's ``[identification]`` table's.
     options : fields of those settings in place of their values (``solver``,
@@ -76,6 +77,10 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
         from bwim.estimators.dp import identify_dp
 
         estimate = identify_dp(problem, record, usc=(method == "dp-usc"), settings=settings)
+    elif method == "lfm":
+        from bwim.estimators.lfm.estimator import identify_lfm
+
+        estimate = identify_lfm(problem, record, settings)
     else:
         from bwim.estimators.mhe import identify_mhe
 

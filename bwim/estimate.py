@@ -217,6 +217,8 @@ class Estimate:
     lambda_selection : :class:`LambdaSelection` (Method II), else None.
     usc : :class:`USCReport` (DP+USC), else None.
     horizon : :class:`HorizonReport` (MHE), else None.
+    load_std : (n_t, n_axles) posterior standard deviation of ``loads`` [N] (the latent force
+        model, ``lfm``), else None.
     details : the method-specific rest, plain values (Method I: the objective, the active bounds,
         the weights' error correlation, ...; Method II: the model's size, rho, ...).
     warnings : what the record says against the result (:class:`bwim.trust.ResultWarning`: a code
@@ -235,6 +237,7 @@ class Estimate:
     usc: USCReport | None = None
     horizon: HorizonReport | None = None
     details: dict = field(default_factory=dict)
+    load_std: np.ndarray | None = None
     warnings: tuple = ()
 
     @property

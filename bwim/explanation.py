@@ -19,6 +19,9 @@ and of the Hessian of the Lagrangian.
   :class:`bwim.estimators.mhe.WindowQP`, from the estimator's cache,
   :func:`bwim.estimators.mhe.window_qp`, for the structure the estimate reports): blocks of
   variables and parameters, and the sparsity of its Hessian and constraint matrix.
+* ``lfm``: the latent force model's augmented state-space model (bridge, static weights,
+  dynamic-load states; the sparsity of ``A_j`` and ``C_j``) and its hyperparameter NLP (the
+  prediction-error likelihood under bounds).
 
 The options are the estimator's (:func:`bwim.estimators.settings.settings_for`): the problem's
 ``[identification]`` table and the options given, an option the method does not take refused
@@ -454,6 +457,76 @@ def explain_mhe(problem, record, how="record", settings=None) -> Explanation:
     return ex
 
 
+def explain_lfm(problem, record, how="record", settings=None) -> Explanation:
+    """The latent force model (:mod:`bwim.estimators.lfm`) for ``record`` with ``settings``
+    (:class:`~bwim.estimators.settings.LFMSettings`, default the problem's): the blocks of the
+    augmented state (bridge, static weights, dynamic-load states) and the sparsity of its
+    transition ``A_j`` and measurement ``C_j`` at the record's middle sample, and the
+    hyperparameter NLP the estimator solves: theta (logs) under bounds, the record's matrices as
+    parameters, the prediction-error negative log-likelihood as the objective (the estimator's
+    own cached graph, :func:`bwim.estimators.lfm.estimator.graph_for`)."""
+    from bwim.estimators.lfm import estimator as E
+    from bwim.estimators.lfm.augmented import augmented_model
+    from bwim.estimators.lfm.likelihood import LFMStructure
+    from bwim.estimators.method_two import record_model
+
+    est = E.identify_lfm(problem, record, settings)
+    d = est.details
+    settings = settings if settings is not None else E.resolve("lfm", problem, None, {})
+    rm = record_model(problem, record, settings)
+    st, h, g = rm.stages, rm.h, rm.model.moment_scale
+    k, a = st.n_outputs, st.n_axles
+    structure = LFMStructure(tuple(settings.components), a, k, settings.sharing == "shared")
+    L0 = d["lfm_load_scale_N"]
+    priors, noise = E.priors_from_values(structure, d["lfm_hyperparameters"], 1.0, 1.0)
+    am = augmented_model(st, h, priors, noise, settings.weight_prior_std, g, L0)
+    N, n = st.n_stages, am.n_states
+    blocks = am.blocks()
+    ex = Explanation(method="lfm",
+                     title=f"bwim explain: latent force model, the hyperparameter likelihood over the augmented "
+                           f"state-space model, {problem.source.name if problem.source else 'problem'}",
+                     record=_record_text(record, how, problem),
+                     solver=(f"ipopt (limited-memory Hessian) on -log p(Z | theta), then the Kalman filter and "
+                             f"smoother of the augmented model ({d.get('lfm_hyperparameter_rule')})"),
+                     options={"modes": settings.modes, "components": list(settings.components),
+                              "sharing": settings.sharing, "starts": settings.starts})
+    per = structure.per_group
+    for grp in range(structure.groups):
+        who = "all axles" if structure.shared else f"axle {grp + 1}"
+        ex.variables.append({"name": f"theta[{who}]", "size": per,
+                             "meaning": "log frequency, damping, sigma of each resonant mode (log length scale, "
+                                        "sigma of a Matern component)"})
+    ex.variables.append({"name": "theta[noise]", "size": k, "meaning": "log noise standard deviation of each sensor"})
+    nb = am.n_bridge
+    ex.parameters += [
+        {"name": "F, Q", "size": nb * nb + k * nb, "meaning": f"the bridge's exact ZOH transition and output "
+                                                             f"({nb} states, Eq. 3.75)"},
+        {"name": "G_j, D_j", "size": (nb + k) * a * N, "meaning": f"the loads' input and feedthrough at each of "
+                                                                 f"{N} samples (the axles' positions)"},
+        {"name": "Z", "size": k * N, "meaning": "the record's moments"},
+        {"name": "s_w", "size": 1, "meaning": "the static weights' diffuse prior standard deviation"}]
+    ex.objective.append({"name": "-log p(Z | theta) / (N k)", "size": N * k,
+                         "meaning": "prediction-error decomposition: sum_j log det S_j + e_j^T S_j^-1 e_j over "
+                                    "the Kalman filter's innovations (Sarkka 2013, Eq. 12.8)"})
+    ex.constraints.append({"name": "bounds", "size": structure.n_theta,
+                           "meaning": "lower <= theta <= upper (lfm_*_bounds); no constraint function g"})
+    ex.notes += [f"augmented state x_j = [{', '.join(f'{b} ({v})' for b, v in blocks.items())}], {n} in all: "
+                 f"x_(j+1) = A_j x_j + w_j, Z_j = C_j x_j + v_j",
+                 "A_j = [[F, G_j Hl], [0, blockdiag(I, expm(F_l h))]], Cov w_j = blockdiag(0, 0, Van Loan Q_l); "
+                 "the loads P_j = Hl x_j (static weight + the first state of each component)",
+                 f"fitted in {d.get('lfm_fit_iterations')} Ipopt iterations "
+                 f"({', '.join(d.get('lfm_fit_statuses') or ['not fitted'])})"]
+    j = N // 2
+    for name, M in ((f"transition A_j (sample {j})", am.A[j]), (f"measurement C_j (sample {j})", am.C[j])):
+        r, c = np.nonzero(M)
+        ex.patterns.append(Pattern(name, M.shape, int(r.size), r, c))
+    th = structure.n_theta
+    rr, cc = np.nonzero(np.ones((th, th)))
+    ex.patterns.append(Pattern("Hessian of -log p in theta", (th, th), th * th, rr, cc,
+                               note="dense: every hyperparameter enters every filter step; approximated by L-BFGS"))
+    return ex
+
+
 # ====================================================================== entry points
 def explain(problem, record=None, method: str = "static", how: str = "record", **options) -> Explanation:
     """The :class:`Explanation` of ``method`` on ``problem`` (``record`` by default from
@@ -463,8 +536,8 @@ def explain(problem, record=None, method: str = "static", how: str = "record", *
     ``print()`` it for the text :func:`format_text` gives."""
     from bwim.estimators.settings import settings_for
 
-    if method not in ("static", "dp", "dp-usc", "mhe"):
-        raise ValueError(f"explain: method must be static, dp, dp-usc or mhe, got {method!r}")
+    if method not in ("static", "dp", "dp-usc", "mhe", "lfm"):
+        raise ValueError(f"explain: method must be static, dp, dp-usc, mhe or lfm, got {method!r}")
     settings = settings_for(method, problem, **options)
     if record is None:
         record, how = record_for(problem)
@@ -472,4 +545,6 @@ def explain(problem, record=None, method: str = "static", how: str = "record", *
         return explain_static(problem, record, how, settings)
     if method in ("dp", "dp-usc"):
         return explain_dp(problem, record, how, usc=(method == "dp-usc"), settings=settings)
+    if method == "lfm":
+        return explain_lfm(problem, record, how, settings)
     return explain_mhe(problem, record, how, settings)

@@ -110,6 +110,10 @@ def plot_estimate_extras(out_dir, estimate, truth=None) -> list[Path]:
         fig, ax = plt.subplots(figsize=(8, 4))
         for i in range(loads.shape[1]):
             line, = ax.plot(t, loads[:, i] / 1e3, lw=1.2, label=f"P_{i + 1} identified")
+            if getattr(estimate, "load_std", None) is not None:     # lfm: the 95 % band
+                sd = np.asarray(estimate.load_std, float)[:, i]
+                ax.fill_between(t, (loads[:, i] - 1.96 * sd) / 1e3, (loads[:, i] + 1.96 * sd) / 1e3,
+                                color=line.get_color(), alpha=0.2, lw=0, label=f"P_{i + 1} 95 %")
             if truth is not None and truth.axle_forces is not None and i < truth.axle_forces.shape[1]:
                 on = np.interp(t, truth.t, truth.axle_forces[:, i])
                 on = np.where(np.isfinite(loads[:, i]), on, np.nan)

@@ -23,7 +23,7 @@ infinite, lambda silently the first grid point and weights of 1e297 N (DP, DP+US
 rather than flagged: no estimate can be computed from such numbers.  1e100 leaves room for any
 record length and is 90 orders of magnitude above the moments of any bridge (~1e8 N m)."""
 
-METHOD_TWO = ("dp", "dp-usc", "mhe")
+METHOD_TWO = ("dp", "dp-usc", "mhe", "lfm")
 """The methods that need a uniformly sampled record of at least 3 samples (the discrete model)."""
 
 UNIFORM_STEP_RTOL = 1e-6

@@ -96,8 +96,23 @@ ENTRY_TIME_SEARCH_FRACTION = 0.5
 BOUND_TOLERANCE = 1e-6
 """A weight within this fraction of the bound's magnitude (at least 1 N) sits at the bound."""
 
+LFM_FLAGGED_BOUNDS = (("sigma_n", "upper"), ("length_s", "upper"), ("noise_std_Nm", "upper"))
+"""The latent force model's hyperparameters (:mod:`bwim.estimators.lfm`) whose maximum-likelihood
+value at this bound is flagged: a component's standard deviation at its upper bound (a dynamic
+load as large as the weights), a Matern length scale at its upper end (a slow load, confounded
+with the static weight), a sensor's noise at its upper bound (the model explains little of the
+record).  Not flagged, because clean bundled records reach them: a damping ratio at either bound
+(the second mode at damping 1, a broadband rather than resonant component: ``rough_road_iso_a``,
+``rough_road_iso_c``, ``speed_10ms``, ``speed_30ms``, the reference crossing at 200 Hz and 5 %
+noise, ISO-A seeds 1 and 3, ISO-C seeds 1 and 2; the sinusoidal loads of ``two_moving_forces``
+and ``noise_5pct`` at damping 0.005), a frequency at a bound (``noise_1pct``: the second mode at
+6 Hz, the bound it shares with the first mode's range; ``problems/reference.toml`` once at 40 Hz
+with damping 1, a nearly white component), a standard deviation or a noise at its lower bound (a
+component or a noise the record does not need)."""
+
 CODES = ("weight_at_bound", "weight_not_finite", "weight_not_positive", "weight_implausible",
-         "fit_residual", "no_signal", "lambda_at_grid_end", "criterion_not_finite", "sparse_record", "entry_time_mismatch")
+         "fit_residual", "no_signal", "lambda_at_grid_end", "criterion_not_finite", "sparse_record", "entry_time_mismatch",
+         "lfm_fit_failed", "lfm_hyperparameter_at_bound")
 """Every warning code, in the order :func:`result_warnings` checks them."""
 
 
@@ -391,6 +406,28 @@ def _sparse_checks(problem, record, estimate) -> list[ResultWarning]:
     return out
 
 
+def _lfm_checks(estimate) -> list[ResultWarning]:
+    d = estimate.details or {}
+    if estimate.method != "lfm" or d.get("lfm_hyperparameter_rule") != "maximum likelihood":
+        return []
+    out = []
+    if d.get("lfm_fit_fallback"):
+        out.append(ResultWarning("lfm_fit_failed",
+                                 f"the hyperparameter fit failed ({', '.join(d.get('lfm_fit_statuses') or [])}): "
+                                 f"the loads and intervals use the start values (the middle of the bounds); "
+                                 f"a record too short or too noisy for the load spectrum? Give "
+                                 f"identification.lfm_hyperparameters"))
+    hits = [(n, side) for n, side in zip(d.get("lfm_hyperparameters_at_bound") or [],
+                                         d.get("lfm_hyperparameter_bound_sides") or [])
+            if (n.split(" ")[-1], side) in LFM_FLAGGED_BOUNDS]
+    if hits and not d.get("lfm_fit_fallback"):
+        out.append(ResultWarning("lfm_hyperparameter_at_bound",
+                                 f"{'; '.join(f'{n} at its {side} bound' for n, side in hits)}: the record's "
+                                 f"load spectrum or noise lies outside the prior's range (widen the "
+                                 f"identification.lfm_*_bounds, or check the record)"))
+    return out
+
+
 def result_warnings(problem, record, estimate, influence_lines=None) -> tuple[ResultWarning, ...]:
     """The warnings the record raises against ``estimate`` (empty when nothing is wrong).
 
@@ -403,7 +440,9 @@ def result_warnings(problem, record, estimate, influence_lines=None) -> tuple[Re
     :data:`MIN_SAMPLES_ON_SPAN` samples, or (Method II) a sampling rate under
     :data:`NYQUIST_FACTOR` times the bridge's first natural frequency; the record explained
     clearly better with the crossing moved in time (:data:`ENTRY_TIME_RESIDUAL_RATIO`, checked with
-    ``influence_lines``, :func:`bwim.influence.resolve`'s argument, when the record has a signal).
+    ``influence_lines``, :func:`bwim.influence.resolve`'s argument, when the record has a signal);
+    the latent force model's hyperparameter fit failed (its start values used) or ended with a
+    hyperparameter at one of :data:`LFM_FLAGGED_BOUNDS`.
     """
     weights = np.asarray(estimate.axle_weights, dtype=float)
     sparse = _sparse_checks(problem, record, estimate)
@@ -416,4 +455,5 @@ def result_warnings(problem, record, estimate, influence_lines=None) -> tuple[Re
     out += sparse
     if not (silent or sparse or signal):
         out.append(_arrival_check(problem, record, influence_lines))
+    out += _lfm_checks(estimate)
     return tuple(w for w in out if w is not None)

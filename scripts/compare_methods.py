@@ -1,4 +1,4 @@
-"""Method I, DP, DP+USC and MHE on a grid of speeds, roads and noise from the reference problem.
+"""Method I, DP, DP+USC, MHE and LFM on a grid of speeds, roads and noise from the reference problem.
 
 The grid: ``problems/reference.toml`` at speeds 10, 20, 30 m/s, roads smooth, ISO-A,
 ISO-B, noise 0 and 5 %, sampled at ``--rate`` (200 Hz).  Each record is simulated by the forward
@@ -9,7 +9,9 @@ model (the half-car on the road, so the axle forces are the truth) and identifie
 * MHE (``bwim.estimators.mhe``: static component, exact arrival cost, its default window, step
   and solver unless ``--window``/``--step`` [s] are given) at DP+USC's lambda: the same semantics,
   and MHE's own "gcv" would pick the same value (it calls DP's GCV on the USC fixed point);
-  ``--mhe-bounds`` adds 0 <= P.
+  ``--mhe-bounds`` adds 0 <= P;
+* LFM (``bwim.estimators.lfm``: the latent force model, its hyperparameters by maximum
+  likelihood, the Kalman smoother's loads).
 
 Per record and method: static weight errors (Eq. 3.88, each axle and gross), load errors
 (Eq. 3.86 on the samples each axle is on the span; Method I's constant weights held as loads),
@@ -95,6 +97,7 @@ def main(argv=None):
         ests["MHE"] = timed(lambda: api.identify(problem, record, method="mhe", regularization=lam,
                                                  window=window, step=step,
                                                  nonnegative=bool(args.mhe_bounds)))
+        ests["LFM"] = timed(lambda: api.identify(problem, record, method="lfm"))
         on = np.isfinite(ests["DP+USC"][0].loads)
         case = f"{speed:g}-{road}-{noise * 100:g}"
         for name, (est, dt) in ests.items():
@@ -117,7 +120,7 @@ def main(argv=None):
                             "emitted_weight_error_2_percent": em[1],
                             "window_s": est.info["window_s"], "solver": est.info["solver"]})
             rows.append(row)
-        r = {row["method"]: row for row in rows[-4:]}
+        r = {row["method"]: row for row in rows[-len(ests):]}
         print(f"{case:>14}: weight errors [%] " + "; ".join(
             f"{m} {r[m]['weight_error_1_percent']:+.2f}/{r[m]['weight_error_2_percent']:+.2f}" for m in r)
             + f"  | MHE - DP+USC {max(abs(r['MHE']['weight_error_1_percent']) - abs(r['DP+USC']['weight_error_1_percent']), abs(r['MHE']['weight_error_2_percent']) - abs(r['DP+USC']['weight_error_2_percent'])):+.2e} pp"

@@ -10,8 +10,9 @@ README is touched):
   computed in ``--out`` are reused: a rerun is cheap);
 * **speed**: the output of ``scripts/compare_solvers_static.py`` (Method I, Ipopt against
   sqpmethod), ``scripts/benchmark_dp.py`` (DP and DP+USC against the dense solve),
-  ``scripts/benchmark_forward.py`` (the forward model) and ``scripts/benchmark_mhe.py`` (the
-  moving horizon against its previous path), each as printed.
+  ``scripts/benchmark_forward.py`` (the forward model), ``scripts/benchmark_mhe.py`` (the
+  moving horizon against its previous path) and ``scripts/lfm_reference.py`` (the latent
+  force model's load errors, intervals and time beside DP+USC), each as printed.
 
 A script that is missing or fails is reported in its place, so the README says what was not
 measured.  Times depend on the machine: the block records the date, the CPU count and Python.
@@ -43,6 +44,8 @@ SPEED_SCRIPTS = [
      "benchmark_forward.py", ["--repeats", "7"], ["--repeats", "5"]),
     ("Method II: the moving horizon's real-time factor with its defaults (reference, 200 Hz and 1 kHz)",
      "benchmark_mhe.py", ["--repeat", "3"], ["--repeat", "1", "--rates", "200"]),
+    ("Method II with a learned load prior: LFM against DP+USC (reference crossing, 200 Hz, 5 % noise)",
+     "lfm_reference.py", ["--seeds", "1", "2", "3"], ["--seeds", "1"]),
 ]
 
 

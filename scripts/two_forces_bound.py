@@ -13,6 +13,8 @@ Eq. 3.73, which DP+USC uses for the dynamic part) can extract, seed by seed:
   estimate that zero-order Tikhonov is, with the best prior variance;
 * ``smooth best``  -- a Matern-3/2 prior (correlation time and variance chosen against the truth):
   what a smoothness regulariser could do;
+* ``LFM``          -- the latent force model (``bwim.identify(method="lfm")``: two
+  resonant modes a load, hyperparameters by maximum likelihood from the record alone);
 * ``spectral``     -- a prior that knows the forces' harmonics (frequencies, amplitudes, and the
   phase relation between the two forces; the phases themselves random;
   :func:`bwim.estimators.dp.harmonic_prior_covariance`): what the data allow given the right
@@ -64,6 +66,7 @@ def one_seed(noise, seed, modes, grid):
     baseline = load_error_percent(np.where(np.isfinite(truth), rec.static_axle_loads, np.nan), truth)
     row = {"baseline": baseline}
 
+    row["LFM"] = load_error_percent(api.identify(problem, rec, method="lfm").loads, truth)
     est = D.identify_dp(problem, rec, usc=True, regularization="gcv", modes=modes)
     row["DP+USC gcv"] = load_error_percent(est.loads, truth)
     row["DP+USC best"] = min((load_error_percent(D.identify_dp(problem, rec, usc=True, regularization=lam,

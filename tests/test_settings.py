@@ -23,7 +23,7 @@ from bwim.problem import IdentificationSettings, problem_from_dict
 
 ROOT = Path(__file__).resolve().parent.parent
 REF_PATH = ROOT / "problems" / "reference.toml"
-CLASSES = (S.StaticSettings, S.DPSettings, S.MHESettings)
+CLASSES = (S.StaticSettings, S.DPSettings, S.MHESettings, S.LFMSettings)
 
 # a valid value that is not the default, and the value the settings hold for it
 SAMPLES = {
@@ -53,6 +53,21 @@ SAMPLES = {
     (S.MHESettings, "rate_penalty"): (2.0, 2.0),
     (S.MHESettings, "formulation"): ("condensed", "condensed"),
     (S.MHESettings, "solver_options"): ({"osqp": {"max_iter": 100}}, {"osqp": {"max_iter": 100}}),
+    (S.LFMSettings, "modes"): (4, 4),
+    (S.LFMSettings, "static_correction"): (False, False),
+    (S.LFMSettings, "load_position"): ("start", "start"),
+    (S.LFMSettings, "coordinates"): ("nodal", "nodal"),
+    (S.LFMSettings, "components"): (["resonant", "resonant", "matern52"], ("resonant", "resonant", "matern52")),
+    (S.LFMSettings, "sharing"): ("per-axle", "per-axle"),
+    (S.LFMSettings, "frequency_bounds"): ([[1.0, 5.0], [8.0, 20.0]], ((1.0, 5.0), (8.0, 20.0))),
+    (S.LFMSettings, "damping_bounds"): ([0.01, 0.5], (0.01, 0.5)),
+    (S.LFMSettings, "length_bounds"): ([0.01, 1.0], (0.01, 1.0)),
+    (S.LFMSettings, "sigma_bounds"): ([1e-3, 0.5], (1e-3, 0.5)),
+    (S.LFMSettings, "noise_bounds"): ([1e-3, 0.3], (1e-3, 0.3)),
+    (S.LFMSettings, "starts"): (2, 2),
+    (S.LFMSettings, "weight_prior_std"): (2.0e6, 2.0e6),
+    (S.LFMSettings, "hyperparameters"): ([5.0, 0.1, 1e3, 15.0, 0.2, 5e2, 1e3, 1e3, 1e3],
+                                         (5.0, 0.1, 1e3, 15.0, 0.2, 5e2, 1e3, 1e3, 1e3)),
 }
 
 # bwim identify flag (argparse) for a field: --lambda sets regularization, --influence-lines ...
@@ -80,6 +95,16 @@ NO_FLAG = {
     "load_cap": "the MHE's bounds, chosen once: the problem file's",
     "rate_penalty": "the MHE's formulation, chosen once: the problem file's",
     "formulation": "solver tuning (each solver has its default): the problem file's",
+    "components": "the latent force model's prior, a list: the problem file's",
+    "sharing": "the latent force model's prior, chosen once: the problem file's",
+    "frequency_bounds": "pairs of bounds of the prior's frequencies: the problem file's",
+    "damping_bounds": "bounds of the prior's hyperparameters: the problem file's",
+    "length_bounds": "bounds of the prior's hyperparameters: the problem file's",
+    "sigma_bounds": "bounds of the prior's hyperparameters: the problem file's",
+    "noise_bounds": "bounds of the noise's hyperparameters: the problem file's",
+    "starts": "optimiser control of the hyperparameter fit: the problem file's",
+    "weight_prior_std": "the static weights' diffuse prior, set once: the problem file's",
+    "hyperparameters": "a list of fixed hyperparameters: the problem file's",
 }
 EXPLAIN_FLAGS = {"solver", "modes", "window"}
 
@@ -227,6 +252,9 @@ def capture_estimators(monkeypatch):
     monkeypatch.setattr(static, "identify_static", fake)
     monkeypatch.setattr(dp, "identify_dp", fake_dp)
     monkeypatch.setattr(mhe, "identify_mhe", fake)
+    from bwim.estimators.lfm import estimator as lfm
+
+    monkeypatch.setattr(lfm, "identify_lfm", fake)
     return seen
 
 
@@ -267,7 +295,10 @@ def test_a_misspelled_option_is_refused_on_every_path_before_anything_runs(metho
     with pytest.raises(S.SettingKeyError) as err:
         S.settings_for(method, REF, **{typo: given})
     assert_one_line_refusal(str(err.value), typo, f"identify (method {method})", f"options of {method}: {valid}")
-    estimator = {"static": identify_static, "dp": identify_dp, "dp-usc": identify_dp, "mhe": identify_mhe}[method]
+    from bwim.estimators.lfm.estimator import identify_lfm
+
+    estimator = {"static": identify_static, "dp": identify_dp, "dp-usc": identify_dp, "mhe": identify_mhe,
+                 "lfm": identify_lfm}[method]
     with pytest.raises(S.SettingKeyError, match=repr(typo)):
         estimator(REF, None, **{typo: given})                    # the keyword form of the estimators
     seen = capture_estimators(monkeypatch)

@@ -20,7 +20,7 @@ def add_parser(sub) -> None:
 
     p.add_argument("--method", default="static", choices=METHOD_CHOICES,
                    help="the estimator whose problem is shown: static (Method I, default), dp, "
-                        "dp-usc or mhe (one window)")
+                        "dp-usc, mhe (one window) or lfm (the augmented model and the likelihood NLP)")
     p.add_argument("--solver", default=None,
                    help=f"static: {' or '.join(STATIC_SOLVERS)} (default {STATIC_SOLVERS[0]}); "
                         f"mhe: {', '.join(MHE_SOLVERS)} (default {MHE_DEFAULT_SOLVER})")

@@ -106,7 +106,10 @@ def add_parser(sub) -> None:
     p.add_argument("--method", default="static", choices=METHOD_CHOICES,
                    help="static: Method I, constant weights from influence lines (default); "
                         "dp: Method II, Tikhonov by dynamic programming; dp-usc: dp with the "
-                        "updated static component; mhe: Method II as a moving-horizon estimator")
+                        "updated static component; mhe: Method II as a moving-horizon estimator; "
+                        "lfm: Method II with a dynamic-load prior learned from the record (latent "
+                        "force model: Kalman smoother, hyperparameters by maximum likelihood, "
+                        "standard deviations of every weight and load)")
     p.add_argument("--solver", default=None,
                    help=f"static: {' or '.join(STATIC_SOLVERS)} (default {STATIC_SOLVERS[0]}); "
                         f"mhe: {', '.join(MHE_SOLVERS)} (default {MHE_DEFAULT_SOLVER}); dp and "
@@ -137,7 +140,7 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-METHOD_CHOICES = ("static", "dp", "dp-usc", "mhe")
+METHOD_CHOICES = ("static", "dp", "dp-usc", "mhe", "lfm")
 
 OUTPUTS = ("fit.csv", "loads.csv", "fit.png", "loads.png", "lcurve.png", "gcv.png", "summary.json")
 """The files ``bwim identify`` writes into ``--out`` (the PNGs with ``--plot``)."""
@@ -205,6 +208,8 @@ def run(args) -> int:
             loads = np.asarray(estimate.loads, dtype=float)
             cols = {"t": t}
             cols.update({f"P_{i + 1}": loads[:, i] for i in range(loads.shape[1])})
+            if estimate.load_std is not None:   # lfm: the posterior standard deviations [N]
+                cols.update({f"P_{i + 1}_std": estimate.load_std[:, i] for i in range(loads.shape[1])})
             write_csv(out.file("loads.csv"), cols)
             written.append(out.file("loads.csv"))
         if getattr(args, "plot", False) and estimate.fitted_moments is not None:

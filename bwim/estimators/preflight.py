@@ -37,6 +37,18 @@ def check_method(method: str, settings, problem) -> None:
         except RuntimeError as exc:
             raise ValueError(f"identification.solver_options = {shorten(str(settings.solver_options))} "
                              f"({settings.solver}): {one_line(exc)}") from None
+    elif method == "lfm":
+        from bwim.estimators.lfm.likelihood import LFMStructure
+
+        if settings.hyperparameters is None and not ca.has_nlpsol("ipopt"):
+            raise ValueError("identification.lfm_hyperparameters: none given and Ipopt, which fits them, "
+                             "is not available in this CasADi build")
+        if settings.hyperparameters is not None and problem is not None:
+            st = LFMStructure(tuple(settings.components), problem.n_axles, len(problem.sensor_positions),
+                              settings.sharing == "shared")
+            if len(settings.hyperparameters) != st.n_theta:
+                raise ValueError(f"identification.lfm_hyperparameters: {st.n_theta} values needed "
+                                 f"({', '.join(st.names())}), got {len(settings.hyperparameters)}")
     elif method == "mhe":
         from bwim.estimators.mhe import tuned_solver_options
 

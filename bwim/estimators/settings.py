@@ -375,13 +375,138 @@ class MHESettings(MethodTwoSettings):
         return self.formulation or MHE_DEFAULT_FORMULATION[self.solver]
 
 
+# ====================================================================== Method II, latent force model
+LFM_COMPONENTS = ("resonant", "matern32", "matern52")
+LFM_SHARINGS = ("shared", "per-axle")
+
+
+def _check_pairs(name: str, value, count: int | None = None):
+    """Pairs (lower, upper) of positive numbers with lower < upper."""
+    wrong = f"identification.{name} must be pairs [lower, upper] of positive numbers, lower < upper, got {shown(value)}"
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(wrong) from None
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != 2 or not np.all(np.isfinite(arr)) or np.any(arr <= 0) \
+            or np.any(arr[:, 0] >= arr[:, 1]):
+        raise ValueError(wrong)
+    if count is not None and arr.shape[0] != count:
+        raise ValueError(f"identification.{name} must give {count} pair(s), one a resonant component, "
+                         f"got {shown(value)}")
+    return tuple(tuple(float(v) for v in r) for r in arr)
+
+
+@dataclass(frozen=True)
+class LFMSettings:
+    """Method II with a learned dynamic-load prior (:mod:`bwim.estimators.lfm`).
+
+    Attributes
+    ----------
+    modes : the bridge modes kept, as for DP (default 4: the static correction keeps the
+        statics exact; the load prior's states come on top.  On the reference crossing at 200 Hz
+        4 modes give the load errors and weights of 6 within the seeds' spread, ISO-A 0.549 against
+        0.557 of the constant baseline's, ISO-C 0.427 against 0.419, at about 0.75 of the cost).
+        0: every FE DOF (slow).
+    static_correction : as for DP (:class:`MethodTwoSettings`), default true.
+    load_position : as for DP, default "midpoint".
+    coordinates : as for DP, default "modal".
+    components : each axle's dynamic-load prior, TOML ``lfm_components``: a list of "resonant"
+        (a damped mode), "matern32", "matern52"; default two resonant modes (body, axle hop).
+    sharing : "shared" (default: one set of hyperparameters for all axles) or "per-axle", TOML
+        ``lfm_sharing``.
+    frequency_bounds : [Hz] one (lower, upper) a resonant component, TOML
+        ``lfm_frequency_bounds``; default (0.5, 6) for the first, (6, 40) for the second, (0.5, 40)
+        beyond.
+    damping_bounds : damping ratio bounds of the resonant components, TOML ``lfm_damping_bounds``
+        (default (0.005, 1)).
+    length_bounds : [s] Matern length-scale bounds, TOML ``lfm_length_bounds`` (default (0.005, 2)).
+    sigma_bounds : bounds of each component's standard deviation as a fraction of the load scale
+        (the mean constant-load fit of an axle), TOML ``lfm_sigma_bounds`` (default (1e-4, 1)).
+    noise_bounds : bounds of each sensor's noise standard deviation as a fraction of its record's
+        standard deviation, TOML ``lfm_noise_bounds`` (default (1e-4, 0.5)).
+    starts : Ipopt starts of the hyperparameter fit, TOML ``lfm_starts`` (default 3; those
+        after two that agree are skipped, :func:`bwim.estimators.lfm.likelihood.fit`).
+    weight_prior_std : [N] the static weights' prior standard deviation (diffuse), TOML
+        ``lfm_weight_prior_std`` (default 1e6).
+    hyperparameters : fixed hyperparameters instead of the fit (physical values in the order of
+        :meth:`bwim.estimators.lfm.likelihood.LFMStructure.names`: per component f [Hz], zeta,
+        sigma [N] or ell [s], sigma [N]; then each sensor's noise [N m]), TOML
+        ``lfm_hyperparameters``; default None: fitted by maximum likelihood.
+    """
+
+    modes: int = _setting(4)
+    static_correction: bool = _setting(True)
+    load_position: str = _setting("midpoint")
+    coordinates: str = _setting("modal")
+    components: tuple = _setting(("resonant", "resonant"), toml="lfm_components")
+    sharing: str = _setting("shared", toml="lfm_sharing")
+    frequency_bounds: tuple | None = _setting(None, "Hz", toml="lfm_frequency_bounds")
+    damping_bounds: tuple = _setting((0.005, 1.0), toml="lfm_damping_bounds")
+    length_bounds: tuple = _setting((0.005, 2.0), "s", toml="lfm_length_bounds")
+    sigma_bounds: tuple = _setting((1e-4, 1.0), toml="lfm_sigma_bounds")
+    noise_bounds: tuple = _setting((1e-4, 0.5), toml="lfm_noise_bounds")
+    starts: int = _setting(3, toml="lfm_starts")
+    weight_prior_std: float = _setting(1.0e6, "N", toml="lfm_weight_prior_std")
+    hyperparameters: tuple | None = _setting(None, toml="lfm_hyperparameters")
+
+    def __post_init__(self):
+        if not _is_whole(self.modes) or self.modes < 0:
+            raise ValueError(f"identification.modes must be a non-negative integer, got {shown(self.modes)}")
+        _set(self, "modes", int(self.modes))
+        _set(self, "static_correction", check_bool("static_correction", self.static_correction))
+        check_choice("load_position", self.load_position, LOAD_POSITIONS)
+        check_choice("coordinates", self.coordinates, COORDINATES)
+        comps = (self.components,) if isinstance(self.components, str) else self.components
+        try:
+            comps = tuple(comps)
+        except TypeError:
+            comps = ()
+        if not comps or not all(isinstance(c, str) and c in LFM_COMPONENTS for c in comps):
+            raise ValueError(f"identification.lfm_components must be a list of {', '.join(map(repr, LFM_COMPONENTS))}, "
+                             f"got {shown(self.components)}")
+        _set(self, "components", comps)
+        check_choice("lfm_sharing", self.sharing, LFM_SHARINGS)
+        n_res = sum(c == "resonant" for c in comps)
+        if self.frequency_bounds is not None:
+            _set(self, "frequency_bounds", _check_pairs("lfm_frequency_bounds", self.frequency_bounds, n_res))
+        _set(self, "damping_bounds", _check_pairs("lfm_damping_bounds", self.damping_bounds, 1)[0])
+        _set(self, "length_bounds", _check_pairs("lfm_length_bounds", self.length_bounds, 1)[0])
+        _set(self, "sigma_bounds", _check_pairs("lfm_sigma_bounds", self.sigma_bounds, 1)[0])
+        _set(self, "noise_bounds", _check_pairs("lfm_noise_bounds", self.noise_bounds, 1)[0])
+        if not _is_whole(self.starts) or self.starts < 1:
+            raise ValueError(f"identification.lfm_starts must be a positive integer, got {shown(self.starts)}")
+        _set(self, "starts", int(self.starts))
+        _set(self, "weight_prior_std", check_positive("identification.lfm_weight_prior_std", self.weight_prior_std))
+        if self.hyperparameters is not None:
+            v = check_finite_array("identification.lfm_hyperparameters", self.hyperparameters)
+            if v.ndim != 1 or np.any(v <= 0):
+                raise ValueError(f"identification.lfm_hyperparameters must be a list of positive numbers, "
+                                 f"got {shown(self.hyperparameters)}")
+            _set(self, "hyperparameters", tuple(float(x) for x in v))
+
+    # what the shared Method II model checks read (bwim.sizes.check_method_two): no lambda grid
+    regularization = 1.0
+    lambda_grid = ()
+
+    @property
+    def resonant_bounds(self) -> tuple:
+        """(lower, upper) [Hz] of each resonant component (the defaults where none are given)."""
+        if self.frequency_bounds is not None:
+            return self.frequency_bounds
+        n = sum(c == "resonant" for c in self.components)
+        return tuple([(0.5, 6.0), (6.0, 40.0)][i] if i < 2 else (0.5, 40.0) for i in range(n))
+
+
 # ====================================================================== resolution
-SETTINGS = {"static": StaticSettings, "dp": DPSettings, "dp-usc": DPSettings, "mhe": MHESettings}
+SETTINGS = {"static": StaticSettings, "dp": DPSettings, "dp-usc": DPSettings, "mhe": MHESettings,
+            "lfm": LFMSettings}
 """The settings class of each method."""
 
 METHODS = tuple(SETTINGS)
 
-_CLASSES = (StaticSettings, DPSettings, MHESettings)
+_CLASSES = (StaticSettings, DPSettings, MHESettings, LFMSettings)
 
 
 def toml_keys(cls) -> dict[str, str]:

@@ -1,0 +1,406 @@
+"""The prediction-error log-likelihood as a CasADi graph, and its maximisation by Ipopt.
+
+The filter of :mod:`bwim.estimators.lfm.smoother`, written once per structure as an SX step
+function (the update ``P - W^T W`` with ``W = L^-1 C P``, ``L`` the Cholesky factor of the
+innovation covariance, then the prediction ``A P A^T + Q``; compiled to C with its adjoint and
+kept on disk, :func:`compiled_step`) and folded over the record with
+``mapaccum``; the load prior's exact discretisation (Van Loan, by a differentiable
+scaling-and-squaring Taylor exponential, :func:`bwim.estimators.lfm.kernels.expm_taylor`) comes
+before it in the same graph.  So the log-likelihood's gradient in the hyperparameters is exact
+(reverse mode; checked against finite differences in the tests) and the hyperparameters are
+fitted by maximum marginal likelihood (type-II maximum likelihood; Sarkka 2013, ch. 12) with
+Ipopt over the log-parameters under bounds, limited-memory Hessian, from one start or a few.
+
+The hyperparameters theta (all logs, internal units of :mod:`bwim.estimators.lfm.augmented`):
+for each group (one shared by every axle, or one an axle) and each component its parameters
+(:data:`bwim.estimators.lfm.kernels.PARAMETERS`; sigma / L0), then each sensor's noise standard
+deviation / (g L0).  Standard errors come from the curvature of the log-likelihood at the
+maximum (the inverse of the Hessian of -log p in theta, by central differences of the exact
+gradient), in log terms; ``se(value) = value * se(log value)``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import casadi as ca
+import numpy as np
+
+from bwim.cache import StructureCache
+from bwim.estimators.lfm.kernels import PARAMETERS, component, expm_taylor, state_size
+
+
+@dataclass(frozen=True)
+class LFMStructure:
+    """What the likelihood graph is built for (a cache key with the record's length).
+
+    kinds : component kinds of each axle's prior.  n_axles, n_sensors.  shared : one set of
+    hyperparameters for all axles (else one an axle).
+    """
+
+    kinds: tuple
+    n_axles: int
+    n_sensors: int
+    shared: bool = True
+
+    @property
+    def groups(self) -> int:
+        return 1 if self.shared else self.n_axles
+
+    @property
+    def per_group(self) -> int:
+        return sum(len(PARAMETERS[k]) for k in self.kinds)
+
+    @property
+    def n_theta(self) -> int:
+        return self.groups * self.per_group + self.n_sensors
+
+    @property
+    def dyn_states(self) -> int:
+        """Dynamic states of one axle."""
+        return sum(state_size(k) for k in self.kinds)
+
+    def names(self) -> list[str]:
+        out = []
+        for g in range(self.groups):
+            who = "all axles" if self.shared else f"axle {g + 1}"
+            for c, k in enumerate(self.kinds):
+                out += [f"{who}: {k} {c + 1} {p}" for p in PARAMETERS[k]]
+        out += [f"sensor {s + 1} noise_std_Nm" for s in range(self.n_sensors)]
+        return out
+
+    def split(self, values):
+        """(per-axle list of per-component parameter tuples, noise list) from theta's values."""
+        groups = []
+        i = 0
+        for _ in range(self.groups):
+            comps = []
+            for k in self.kinds:
+                m = len(PARAMETERS[k])
+                comps.append(tuple(values[i + r] for r in range(m)))
+                i += m
+            groups.append(tuple(comps))
+        noise = [values[i + s] for s in range(self.n_sensors)]
+        axles = [groups[0 if self.shared else a] for a in range(self.n_axles)]
+        return axles, noise
+
+
+def _hl(structure: LFMStructure) -> np.ndarray:
+    a, m = structure.n_axles, structure.dyn_states
+    Hl = np.zeros((a, a + a * m))
+    for i in range(a):
+        Hl[i, i] = 1.0
+        j = a + i * m
+        for k in structure.kinds:
+            Hl[i, j] = 1.0
+            j += state_size(k)
+    return Hl
+
+
+def _chol(S, k):
+    L = [[0] * k for _ in range(k)]
+    for i in range(k):
+        for j in range(i + 1):
+            s = S[i, j] - sum(L[i][r] * L[j][r] for r in range(j))
+            L[i][j] = ca.sqrt(s) if i == j else s / L[j][j]
+    return L
+
+
+def _lower(n: int):
+    """The (i, j), i >= j, of an n x n matrix, column by column: the stored half of a covariance."""
+    return [(i, j) for j in range(n) for i in range(j, n)]
+
+
+def _symmetric(entries: dict, n: int) -> ca.SX:
+    """The symmetric SX matrix from its lower entries {(i, j): expression}."""
+    M = ca.SX(n, n)
+    for (i, j), v in entries.items():
+        M[i, j] = v
+        if i != j:
+            M[j, i] = v
+    return M
+
+
+def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function:
+    """One filter step in SX: (x, P, G_j, D_j, z_j, Adyn, Qdyn, R, F, Q) -> (x+, P+, log p(z_j)).
+
+    The covariances P, P+ are passed as their lower halves (:func:`_lower`), and only those are
+    computed: P is symmetric by construction (no symmetrisation needed) and the step and its
+    adjoint hold about half the instructions of the full matrices'.
+    """
+    a, k, m = structure.n_axles, structure.n_sensors, structure.dyn_states
+    Hl = ca.DM(_hl(structure))
+    n = nb + Hl.shape[1]
+    tri = _lower(n)
+    x = ca.SX.sym("x", n)
+    Pv = ca.SX.sym("P", len(tri))
+    P = _symmetric({ij: Pv[t] for t, ij in enumerate(tri)}, n)
+    G = ca.SX.sym("G", nb, a)
+    D = ca.SX.sym("D", k, a)
+    z = ca.SX.sym("z", k)
+    Ad = ca.SX.sym("Adyn", m, a * m)
+    Qd = ca.SX.sym("Qdyn", m, a * m)
+    R = ca.SX.sym("R", k)
+    if modal:
+        Fb = ca.SX.sym("Fblocks", nb // 2, 4)
+        F = ca.blockcat([[ca.diag(Fb[:, 0]), ca.diag(Fb[:, 1])], [ca.diag(Fb[:, 2]), ca.diag(Fb[:, 3])]])
+    else:
+        Fb = ca.SX.sym("F", nb, nb)
+        F = Fb
+    Q = ca.SX.sym("Q", k, nb)
+    C = ca.horzcat(Q, ca.mtimes(D, Hl))
+    CP = ca.mtimes(C, P)
+    S = ca.mtimes(CP, C.T) + ca.diag(R)
+    L = _chol(S, k)
+    e = z - ca.mtimes(C, x)
+    # forward substitution with L: W = L^-1 C P, y = L^-1 e
+    Wr, yr = [], []
+    for i in range(k):
+        w_i = CP[i, :]
+        y_i = e[i]
+        for r in range(i):
+            w_i = w_i - L[i][r] * Wr[r]
+            y_i = y_i - L[i][r] * yr[r]
+        Wr.append(w_i / L[i][i])
+        yr.append(y_i / L[i][i])
+    W = ca.vertcat(*Wr)
+    y = ca.vertcat(*yr)
+    ll = -sum(ca.log(L[i][i]) for i in range(k)) - 0.5 * ca.dot(y, y) - 0.5 * k * math.log(2 * math.pi)
+    xf = x + ca.mtimes(W.T, y)
+    Pf = _symmetric({(i, j): P[i, j] - ca.dot(W[:, i], W[:, j]) for i, j in tri}, n)
+    # the transition: bridge [F, G Hl], weights constant, each axle's components block-diagonal
+    blocks = [ca.SX.eye(a)]
+    qblocks = [ca.SX.zeros(a, a)]
+    for i in range(a):
+        j = 0
+        for kind in structure.kinds:
+            s = state_size(kind)
+            blocks.append(Ad[j:j + s, i * m + j:i * m + j + s])
+            qblocks.append(Qd[j:j + s, i * m + j:i * m + j + s])
+            j += s
+    Al = ca.diagcat(*blocks)
+    A = ca.blockcat([[F, ca.mtimes(G, Hl)], [ca.SX.zeros(Hl.shape[1], nb), Al]])
+    Qp = ca.diagcat(ca.SX.zeros(nb, nb), *qblocks)
+    xn = ca.mtimes(A, xf)
+    M = ca.mtimes(Pf, A.T)
+    Pn = ca.vertcat(*[ca.mtimes(A[i, :], M[:, j]) + Qp[i, j] for i, j in tri])
+    return ca.Function("lfm_filter_step", [x, Pv, G, D, z, Ad, Qd, R, Fb, Q], [xn, Pn, ll])
+
+
+COMPILER_FLAGS = ("-O2", "-fPIC", "-shared")
+
+
+def compiled_step(step: ca.Function) -> ca.Function:
+    """The filter step and its reverse derivative as C, compiled once into the disk cache.
+
+    The step (~17k SX instructions on the reference crossing) and its adjoint (~44k) are
+    generated by ``casadi.CodeGenerator`` into one C file and compiled with the machine's C
+    compiler into a shared library in :func:`bwim.model.compiled.cache_folder`, named by a hash
+    of the code: a later process, or another record length, loads it without compiling.  Loaded
+    by ``casadi.external``, which finds the adjoint ``adj1_lfm_filter_step`` in the same library,
+    so the likelihood's reverse gradient runs compiled code in both sweeps.  Without a C compiler
+    (or if it fails) the SX step is returned unchanged: the same values, several times slower.
+    """
+    import hashlib
+    import os
+    from pathlib import Path
+    import subprocess
+    import tempfile
+
+    from bwim.model.compiled import c_compiler, cache_folder
+
+    try:
+        cc = c_compiler()
+    except RuntimeError:
+        return step
+    name = step.name()
+    with tempfile.TemporaryDirectory() as tmp:
+        cg = ca.CodeGenerator(f"{name}.c", {"with_header": False})
+        cg.add(step)
+        cg.add(step.reverse(1))
+        cg.generate(tmp + "/")
+        source = Path(tmp, f"{name}.c")
+        digest = hashlib.sha256(source.read_bytes() + " ".join(COMPILER_FLAGS).encode()).hexdigest()[:16]
+        folder = cache_folder()
+        lib = folder / f"{name}_{digest}.so"
+        if not lib.exists():
+            partial = folder / f"{lib.name}.{os.getpid()}.tmp"
+            done = subprocess.run([cc, *COMPILER_FLAGS, str(source), "-o", str(partial), "-lm"],
+                                  capture_output=True, text=True)
+            if done.returncode != 0:
+                partial.unlink(missing_ok=True)
+                return step
+            partial.replace(lib)   # atomic: parallel processes may compile the same library
+    return ca.external(name, str(lib))
+
+
+def load_blocks(structure: LFMStructure, axle_params, h: float, squarings: int):
+    """(Adyn, Qdyn, Pinf blocks) of every axle, CasADi expressions (or NumPy) of the parameters."""
+    Ads, Qds, Ps = [], [], []
+    from bwim.estimators.lfm.kernels import van_loan
+
+    for comps in axle_params:
+        Aa, Qa, Pa = [], [], []
+        for kind, par in zip(structure.kinds, comps):
+            F, Lq, Pinf = component(kind, par)
+            Ad, Qd = van_loan(F, Lq, h, squarings)
+            Aa.append(Ad)
+            Qa.append(Qd)
+            Pa.append(Pinf)
+        Ads.append(ca.diagcat(*Aa))
+        Qds.append(ca.diagcat(*Qa))
+        Ps.append(ca.diagcat(*Pa))
+    return Ads, Qds, Ps
+
+
+@dataclass(frozen=True)
+class LikelihoodGraph:
+    """The built graph: ``loglik(theta, p)`` and its gradient, and the Ipopt solver over theta.
+
+    ``p`` = [vec F (or its blocks), vec Q, vec G (nb x a N), vec D (k x a N), vec Z (k x N), s_w].
+    """
+
+    structure: LFMStructure
+    n_bridge: int
+    n_stages: int
+    modal: bool
+    loglik: ca.Function       # (theta, p) -> log p(Z) (internal units)
+    gradient: ca.Function     # (theta, p) -> d log p / d theta
+    solver: ca.Function       # nlpsol over theta, objective -log p / (N k)
+    n_params: int
+
+    def pack(self, Fpart, Q, G, D, z, weight_std) -> np.ndarray:
+        """The parameter vector p from the record's matrices (internal units)."""
+        a = self.structure.n_axles
+        Gm = np.asarray(G).transpose(1, 0, 2).reshape(self.n_bridge, self.n_stages * a)   # [G_0 G_1 ...]
+        Dm = np.asarray(D).transpose(1, 0, 2).reshape(-1, self.n_stages * a)
+        parts = [np.asarray(Fpart).ravel(order="F"), np.asarray(Q).ravel(order="F"), Gm.ravel(order="F"),
+                 Dm.ravel(order="F"), np.asarray(z).T.ravel(order="F"), [float(weight_std)]]
+        return np.concatenate([np.asarray(v, float).ravel() for v in parts])
+
+
+def build_graph(structure: LFMStructure, n_bridge: int, n_stages: int, h: float, squarings: int,
+                modal: bool) -> LikelihoodGraph:
+    """Build the graph (prefer :func:`likelihood_graph`, which caches it per structure)."""
+    a, k, nb, N = structure.n_axles, structure.n_sensors, n_bridge, n_stages
+    m = structure.dyn_states
+    step = compiled_step(_step_function(structure, nb, modal))
+    fold = step.mapaccum("lfm_filter", N, 2)
+    theta = ca.MX.sym("theta", structure.n_theta)
+    fsize = (nb // 2) * 4 if modal else nb * nb
+    sizes = [fsize, k * nb, nb * a * N, k * a * N, k * N, 1]
+    p = ca.MX.sym("p", sum(sizes))
+    parts = ca.vertsplit(p, list(np.cumsum([0] + sizes)))
+    Fpart = ca.reshape(parts[0], nb // 2, 4) if modal else ca.reshape(parts[0], nb, nb)
+    Q = ca.reshape(parts[1], k, nb)
+    G = ca.reshape(parts[2], nb, a * N)
+    D = ca.reshape(parts[3], k, a * N)
+    Z = ca.reshape(parts[4], k, N)
+    sw = parts[5]
+    vals = [ca.exp(theta[i]) for i in range(structure.n_theta)]
+    axle_params, noise = structure.split(vals)
+    Ads, Qds, Ps = load_blocks(structure, axle_params, h, squarings)
+    Adyn = ca.horzcat(*Ads)
+    Qdyn = ca.horzcat(*Qds)
+    R = ca.vertcat(*[s * s for s in noise])
+    x0 = ca.MX.zeros(nb + a + a * m)
+    P0 = ca.diagcat(ca.MX.zeros(nb, nb), sw * sw * ca.MX.eye(a), *Ps)
+    n = nb + a + a * m
+    P0 = ca.vertcat(*[P0[i, j] for i, j in _lower(n)])
+    _, _, lls = fold(x0, P0, G, D, Z, Adyn, Qdyn, R, Fpart, Q)
+    ll = ca.sum2(lls)
+    loglik = ca.Function("lfm_loglik", [theta, p], [ll])
+    gradient = ca.Function("lfm_loglik_gradient", [theta, p], [ca.gradient(ll, theta)])
+    nlp = {"x": theta, "p": p, "f": -ll / (N * k)}
+    opts = {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes",
+            # a long L-BFGS memory (30 pairs in 9-20 parameters): on the reference crossing ~25
+            # iterations and ~1.5 likelihoods an iteration, against ~40 and ~5 with the default 6
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_max_history": 30,
+            "ipopt.tol": 1e-5, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 5, "ipopt.max_iter": 100}
+    solver = ca.nlpsol("lfm_hyperparameters", "ipopt", nlp, opts)
+    return LikelihoodGraph(structure, nb, N, modal, loglik, gradient, solver, sum(sizes))
+
+
+GRAPH_CACHE = StructureCache("lfm_likelihood", maxsize=8)
+"""Likelihood graphs by (structure, bridge states, record length, h, squarings, F's form): the
+graph of one record length serves every record of that length."""
+
+
+def likelihood_graph(structure: LFMStructure, n_bridge: int, n_stages: int, h: float, squarings: int,
+                     modal: bool) -> LikelihoodGraph:
+    key = (structure, int(n_bridge), int(n_stages), round(float(h), 15), int(squarings), bool(modal))
+    return GRAPH_CACHE.get_or_build(key, lambda: build_graph(structure, n_bridge, n_stages, h, squarings, modal))
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The maximum-likelihood fit: theta (logs), log p (internal units), per-start statuses, the
+    covariance of theta from the curvature (None if the curvature is not positive definite)."""
+
+    theta: np.ndarray
+    loglik: float
+    statuses: tuple
+    success: bool
+    covariance: np.ndarray | None
+    at_bound: tuple
+    iterations: int
+
+
+AGREEMENT_NATS = 0.01
+"""Two starts whose maxima differ by less than this in log p (nats) found the same maximum."""
+
+
+def fit(graph: LikelihoodGraph, p, starts, lower, upper) -> FitResult:
+    """Maximise log p over theta in [lower, upper] (logs) from the starts in turn; the best solve
+    wins.  Once two successful starts agree on the maximum (within :data:`AGREEMENT_NATS`) the
+    remaining starts are skipped: on the reference crossing every start reaches the same maximum,
+    while on the two-force benchmark's nearly sinusoidal loads the likelihood has local maxima
+    in the frequencies (5 % noise, seed 1: the middle start's is 18 nats below the best)."""
+    iters = 0
+    scale = graph.n_stages * graph.structure.n_sensors      # the objective is -log p / (N k)
+    found = []
+    best = None
+    statuses = []
+    for th0 in starts:
+        sol = graph.solver(x0=np.clip(th0, lower, upper), p=p, lbx=lower, ubx=upper)
+        st = graph.solver.stats()
+        statuses.append(st["return_status"])
+        iters += int(st.get("iter_count", 0))
+        th = np.asarray(sol["x"]).ravel()
+        f = float(sol["f"])
+        ok = bool(st["success"]) or st["return_status"] in ("Solved_To_Acceptable_Level",)
+        if np.isfinite(f) and (best is None or (ok, -f) > (best[2], -best[1])):
+            best = (th, f, ok)
+        if ok and np.isfinite(f):
+            if any(abs(f - g) * scale < AGREEMENT_NATS for g in found):
+                break
+            found.append(f)
+    if best is None:
+        return FitResult(np.asarray(starts[0], float), -np.inf, tuple(statuses), False, None, (), iters)
+    th = best[0]
+    ll = float(graph.loglik(th, p))
+    cov = curvature_covariance(graph, th, p)
+    span = np.asarray(upper) - np.asarray(lower)
+    at_bound = tuple(bool(min(t - lo, hi - t) < 1e-3 * max(s, 1e-12))
+                     for t, lo, hi, s in zip(th, lower, upper, span))
+    return FitResult(th, ll, tuple(statuses), best[2], cov, at_bound, iters)
+
+
+def curvature_covariance(graph: LikelihoodGraph, theta, p, step: float = 1e-4):
+    """(-Hessian of log p)^-1 in theta by forward differences of the exact gradient (n + 1
+    gradients; the error O(step) is far below the standard errors' own); None when not positive
+    definite (a flat direction or a maximum on a bound)."""
+    n = theta.size
+    H = np.empty((n, n))
+    g0 = np.asarray(graph.gradient(theta, p)).ravel()
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = step
+        H[:, i] = (np.asarray(graph.gradient(theta + e, p)).ravel() - g0) / step
+    H = -0.5 * (H + H.T)
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        return None
+    Li = np.linalg.inv(L)
+    return Li.T @ Li
