@@ -98,7 +98,7 @@ def test_two_writers_of_one_library_leave_one_loadable_file(tmp_path, monkeypatc
     problem = _fresh(sensor=6.9)
     graph = interaction.crossing_graph(problem, interaction.crossing_grid(
         problem, interaction.beam_for(problem.bridge)))
-    fun = compiled_module._with_constant_columns(graph.chunk, interaction.CHUNK_STEPS)
+    fun = compiled_module._with_constant_columns(graph.step, interaction.CHUNK_STEPS)
     background = compiled_module.CompiledFunction(fun, wait=False)    # takes the lock
     assert not background.ready
     # a second process that does not wait on the lock compiles the same library at the same time

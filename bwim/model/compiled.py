@@ -48,7 +48,8 @@ COMPILER_FLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fPIC", "-shared
 """``-march=native``: the machine's vector instructions (the library's name includes the CPU's, so
 a cache folder shared by other machines gets one library per CPU); ``-ffp-contract=off``: no fused
 multiply-add, so the compiled chunk does exactly the MX graph's floating-point operations and
-their records are equal, not only close (no reassociation either: no ``-ffast-math``)."""
+their records are equal, not only close (no reassociation either: no ``-ffast-math`` and no
+``-fassociative-math``, which would sum the step's dot products in vector lanes)."""
 STALE_LOCK_S = 300.0
 """A compile lock older than this [s] is taken for one left by a process that died."""
 _SERIAL = itertools.count()
@@ -87,15 +88,27 @@ def c_compiler() -> str:
     return found
 
 
-def _with_constant_columns(chunk: ca.Function, n_steps: int) -> ca.Function:
-    """The chunk with ``consts`` and ``v`` taken once (repeated inside the generated code)."""
-    s = ca.MX.sym("state", chunk.size1_in(0))
-    X = ca.MX.sym("X", chunk.size_in(1))
-    W = ca.MX.sym("road", chunk.size_in(2))
-    c = ca.MX.sym("consts", chunk.size1_in(3))
-    v = ca.MX.sym("v", chunk.size1_in(4))
+def _with_constant_columns(step: ca.Function, n_steps: int) -> ca.Function:
+    """``n_steps`` calls of the Newmark step in a row, ``consts`` and ``v`` taken once: every
+    call reads the same buffers (a ``mapaccum`` would copy them into one column a step)."""
+    inner = next(k for k in (10, 5, 2, 1) if n_steps % k == 0)
+    if inner > 1 and n_steps > inner:     # nested, so the generated code has few call sites
+        step = _with_constant_columns(step, inner)
+        n_steps //= inner
+    s = ca.MX.sym("state", step.size1_in(0))
+    X = ca.MX.sym("X", step.size1_in(1), step.size2_in(1) * n_steps)
+    W = ca.MX.sym("road", step.size1_in(2), step.size2_in(2) * n_steps)
+    c = ca.MX.sym("consts", step.size1_in(3))
+    v = ca.MX.sym("v", step.size1_in(4))
+    width = step.size2_in(1)
+    state, outs = s, []
+    for k in range(n_steps):
+        cols = slice(k * width, (k + 1) * width)
+        out = step(state, X[:, cols], W[:, cols], c, v)
+        state = out[0] if width == 1 else out[0][:, -1]
+        outs.append(out)
     return ca.Function("bwim_chunk", [s, X, W, c, v],
-                       chunk(s, X, W, ca.repmat(c, 1, n_steps), ca.repmat(v, 1, n_steps)))
+                       [ca.horzcat(*[o[i] for o in outs]) for i in range(3)])
 
 
 def cpu_identity() -> str:
@@ -287,7 +300,7 @@ class CompiledCrossing:
     def __init__(self, graph, chunk_steps: int, wait: bool = True):
         self.graph = graph
         self.chunk_steps = chunk_steps
-        self.function = CompiledFunction(_with_constant_columns(graph.chunk, chunk_steps), wait=wait)
+        self.function = CompiledFunction(_with_constant_columns(graph.step, chunk_steps), wait=wait)
         self.compile_time = self.function.compile_time
         self._sizes = [graph.step.size1_out(i) for i in range(3)]
 

@@ -334,6 +334,12 @@ class CrossingGraph:
             veh_inv = ca.inv(kv + a1 * cv + a0 * mv)
             parts += [ca.vec(mv), ca.vec(cv), ca.vec(kv), kt, ct, nst, ca.vec(veh_inv),
                       ca.vec(ca.inv(mv))]
+        # the step's state-independent factors: the bridge's constant solve folded into the
+        # Newmark predictors (diagonal), the vehicle's into A_v^-1 M_v and A_v^-1 C_v
+        parts += [bridge_inv * (a0 + a1 * two_xi_omega), bridge_inv * (a2 + a4 * two_xi_omega),
+                  bridge_inv * (a3 + a5 * two_xi_omega)]
+        if vehicle is not None:
+            parts += [ca.vec(ca.mtimes(veh_inv, mv)), ca.vec(ca.mtimes(veh_inv, cv))]
         consts_expr = ca.vertcat(*parts)
         self.constants = ca.Function("constants", [p], [consts_expr], ["p"], ["consts"])
         n_c = consts_expr.numel()
@@ -371,17 +377,24 @@ class CrossingGraph:
         phi_full = np.zeros((2 * (beam.elements + 1), n_b))
         phi_full[beam.free_dofs] = beam.unit_mode_shapes
         modal_table = ca.MX(ca.DM(phi_full.T))      # column k: every mode's value at DOF k
-        element_block = ca.DM(np.arange(4 * n_b))
+        dof_block = ca.DM(np.arange(n_b))
 
         def coupling(xi):
-            """V^T H(x) and V^T dH/dx(x) (Eqs. 3.36, 3.37, 3.45) for an axle at symbolic ``xi``."""
+            """V^T H(x) and V^T dH/dx(x) (Eqs. 3.36, 3.37, 3.45) for an axle at symbolic ``xi``:
+            the four DOF columns of the element gathered one by one and combined with the shape
+            values as scalars (elementwise vector operations, no strided product)."""
             l_e = beam.element_length
             e = ca.fmin(ca.fmax(ca.floor(xi / l_e), 0), beam.elements - 1)
             s = xi / l_e - e
             on = (xi >= 0) * (xi <= beam.span) * inv_s
-            rows = ca.reshape(modal_table.get(False, 2 * n_b * e + element_block), n_b, 4)
             shape, slope = element_shapes(s, l_e)                              # Eqs. 3.17, 3.36
-            return ca.mtimes(rows, ca.vertcat(*shape)) * on, ca.mtimes(rows, ca.vertcat(*slope)) * on
+            start = 2 * n_b * e
+            vh = vdh = 0
+            for k in range(4):
+                col = modal_table.get(False, start + (k * n_b) + dof_block)
+                vh = vh + col * (shape[k] * on)
+                vdh = vdh + col * (slope[k] * on)
+            return vh, vdh
 
         def solve_a0(b):
             out = [b[:n_b] * binv]
@@ -395,51 +408,13 @@ class CrossingGraph:
                 out.append(ca.mtimes(cv_c, vec[n_b:]))
             return ca.vertcat(*out)
 
-        pred_m = a0 * u + a2 * ud + a3 * ua
-        pred_c = a1 * u + a4 * ud + a5 * ua
-        mass_pred = ca.vertcat(pred_m[:n_b], ca.mtimes(mv_c, pred_m[n_b:])) if vehicle is not None else pred_m
-        rhs = mass_pred + c0_times(pred_c)
-        us, ws, zs = [], [], []
-        dcorr = []
-        for i in range(n_a):
-            vh, vdh = coupling(x[i])
-            dcorr.append(beam.section_correction_symbolic(structure.sensor_positions, x[i]))
-            if vehicle is None:
-                rhs = rhs + ca.vertcat(vh * g[i])
-                continue
-            e = ca.DM.zeros(n_v, 1)
-            e[vehicle.axle_dofs[i]] = 1.0
-            u_i = ca.vertcat(vh, -e)
-            w_i = ca.vertcat(vdh, ca.DM.zeros(n_v, 1))
-            z_i = (kt_c[i] + a1 * ct_c[i]) * u_i + ct_c[i] * v[i] * w_i
-            # road forcing and static load; damping coupling c_i u_i u_i^T on the predictor
-            rhs = rhs + u_i * g[i] + ca.vertcat(vh * n_c_static[i], ca.DM.zeros(n_v, 1)) \
-                + ct_c[i] * u_i * ca.dot(u_i, pred_c)
-            us.append(u_i)
-            ws.append(w_i)
-            zs.append(z_i)
-        if vehicle is not None:
-            U, Z = ca.horzcat(*us), ca.horzcat(*zs)
-            y = solve_a0(rhs)
-            W = ca.horzcat(*[solve_a0(U[:, j]) for j in range(n_a)])
-            S = ca.DM.eye(n_a) + ca.mtimes(Z.T, W)
-            u_new = y - ca.mtimes(W, ca.solve(S, ca.mtimes(Z.T, y)))
-        else:
-            u_new = solve_a0(rhs)
-        ua_new = a0 * (u_new - u) - a2 * ud - a3 * ua
-        ud_new = ud + h * ((1 - NEWMARK_GAMMA) * ua + NEWMARK_GAMMA * ua_new)
-        if vehicle is not None:
-            forces = ca.vertcat(*[
-                n_c_static[i] + g[i] - kt_c[i] * ca.dot(us[i], u_new)
-                - ct_c[i] * (ca.dot(us[i], ud_new) + v[i] * ca.dot(ws[i], u_new)) for i in range(n_a)])
-        else:
-            forces = g
-        q_new = u_new[:n_b]
-        moments = ei_c * inv_s * ca.mtimes(qphi_u, q_new)
-        for i in range(n_a):
-            moments = moments + dcorr[i].T * forces[i]
-        self.step = ca.Function("newmark_step", [state, x, w, c, v],
-                                [ca.vertcat(u_new, ud_new, ua_new), forces, moments],
+        fold = unpack[13:18] if vehicle is not None else unpack[5:8]
+        outputs = _modal_step(
+            u, ud, ua, x, g, v, coupling, fold, binv, ei_c, inv_s, qphi_u, n_b, n_a, h,
+            (a0, a1, a2, a3, a4, a5),
+            None if vehicle is None else (vehicle.axle_dofs, kt_c, ct_c, n_c_static, vinv_c),
+            [beam.section_correction_symbolic(structure.sensor_positions, x[i]) for i in range(n_a)])
+        self.step = ca.Function("newmark_step", [state, x, w, c, v], list(outputs),
                                 ["state", "x", "road", "consts", "v"], ["state_next", "P", "M"],
                                 {"cse": True})
 
@@ -560,6 +535,105 @@ class CrossingGraph:
         for i in range(n_a):
             moments = moments + beam.section_correction_symbolic(structure.sensor_positions, x0[i]).T * forces[i]
         return state, forces, moments
+
+
+
+def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_s, qphi_u, n_b, n_a,
+                h, a, axles, dcorr):
+    """One Newmark step of Eq. 3.50 at its structural cost: O(n_b n_axles + n_axles^3).
+
+    The bridge is in mass-normalised modal coordinates with every mode kept, so its constant
+    effective stiffness ``A_b = diag(w^2 + a1 2 xi w + a0)`` is diagonal; the vehicle's ``A_v`` is
+    inverted once (in the constants).  The moving part ``sum_i u_i z_i^T`` (one rank-one term per
+    axle, ``u_i = [V^T H_i; -e_{a_i}]``, ``z_i = (k_i + a1 c_i) u_i + c_i v_i [V^T dH_i; 0]``)
+    is solved by the Woodbury identity, ``u = y - W S^-1 Z^T y`` with ``W = A^-1 U`` and the
+    ``n_axles x n_axles`` matrix ``S = I + Z^T W``.  Every n_b-long operation is one of: the
+    predictor solve ``y_b0 = A_b^-1 (M pred_m + C pred_c)`` (three folded diagonal factors
+    ``fold``), the gather and the 60x4 products of ``V^T H_i``, ``V^T dH_i`` (:func:`coupling`),
+    dot products of those with the state, and the updates of q, q', q''; the inner products the
+    Woodbury solve and the axle forces need are combined from these dots as scalars.
+
+    ``axles`` is None for prescribed moving forces (``g`` the forces), else ``(axle_dofs, k, c,
+    N, A_v^-1)``.  Returns ``(state_next, P, M)``.
+    """
+    a0, a1, a2, a3, a4, a5 = a
+    gam = NEWMARK_GAMMA
+    q, qd, qa = q_all[:n_b], qd_all[:n_b], qa_all[:n_b]
+    cq, cqd, cqa = fold[0], fold[1], fold[2]
+    yb0 = cq * q + cqd * qd + cqa * qa                    # A_b^-1 (M pred_m + C_0 pred_c), bridge
+    vh, vdh = zip(*[coupling(x[i]) for i in range(n_a)])
+    bvh = [binv * vh[j] for j in range(n_a)]             # A_b^-1 V^T H_j
+    if axles is None:
+        q_new = yb0
+        for j in range(n_a):
+            q_new = q_new + bvh[j] * g[j]
+        forces = g
+        extra = ()
+    else:
+        dofs, kt, ct, nst, vinv = axles
+        n_v = q_all.shape[0] - n_b
+        vm, vc = ca.reshape(fold[3], n_v, n_v), ca.reshape(fold[4], n_v, n_v)
+        y, yd, ya = q_all[n_b:], qd_all[n_b:], qa_all[n_b:]
+        yv0 = ca.mtimes(vm, a0 * y + a2 * yd + a3 * ya) + ca.mtimes(vc, a1 * y + a4 * yd + a5 * ya)
+        pc_v = a1 * y + a4 * yd + a5 * ya
+        # scalars: the axles' coupling vectors against the state and each other
+        hq = [ca.dot(vh[i], q) for i in range(n_a)]
+        hqd = [ca.dot(vh[i], qd) for i in range(n_a)]
+        hqa = [ca.dot(vh[i], qa) for i in range(n_a)]
+        hy = [ca.dot(vh[i], yb0) for i in range(n_a)]
+        dy = [ca.dot(vdh[i], yb0) for i in range(n_a)]
+        hb = [[ca.dot(vh[i], bvh[j]) for j in range(n_a)] for i in range(n_a)]
+        db = [[ca.dot(vdh[i], bvh[j]) for j in range(n_a)] for i in range(n_a)]
+        kz = [kt[i] + a1 * ct[i] for i in range(n_a)]
+        cvv = [ct[i] * v[i] for i in range(n_a)]
+        # right-hand side: u_i (g_i + c_i u_i^T pred_c) + [H_i N_i; 0]
+        coef = [g[i] + ct[i] * (a1 * hq[i] + a4 * hqd[i] + a5 * hqa[i] - pc_v[dofs[i]])
+                for i in range(n_a)]
+        fb = [coef[j] + nst[j] for j in range(n_a)]        # bridge weights of A_b^-1 V^T H_j
+        yv = yv0
+        for j in range(n_a):
+            yv = yv - vinv[:, dofs[j]] * coef[j]
+        # Woodbury: S = I + Z^T A^-1 U, r = Z^T y (y = A^-1 rhs)
+        S, r = [], []
+        for i in range(n_a):
+            hy_i = hy[i] + sum(hb[i][j] * fb[j] for j in range(n_a))
+            dy_i = dy[i] + sum(db[i][j] * fb[j] for j in range(n_a))
+            r.append(kz[i] * (hy_i - yv[dofs[i]]) + cvv[i] * dy_i)
+            S.append([(1.0 if i == j else 0.0) + kz[i] * (hb[i][j] + vinv[dofs[i], dofs[j]])
+                      + cvv[i] * db[i][j] for j in range(n_a)])
+        t = ca.solve(ca.blockcat(S), ca.vertcat(*r)) if n_a > 1 else ca.vertcat(r[0] / S[0][0])
+        wts = [fb[j] - t[j] for j in range(n_a)]
+        q_new = yb0
+        for j in range(n_a):
+            q_new = q_new + bvh[j] * wts[j]
+        y_new = yv
+        for j in range(n_a):
+            y_new = y_new + vinv[:, dofs[j]] * t[j]
+        ya_new = a0 * (y_new - y) - a2 * yd - a3 * ya
+        yd_new = yd + h * ((1 - gam) * ya + gam * ya_new)
+        # axle forces (Eq. 3.47) from the same scalars: u_i^T u_new, u_i^T u'_new, w_i^T u_new
+        force_list = []
+        for i in range(n_a):
+            hq_new = hy[i] + sum(hb[i][j] * wts[j] for j in range(n_a))
+            dq_new = dy[i] + sum(db[i][j] * wts[j] for j in range(n_a))
+            hqa_new = a0 * (hq_new - hq[i]) - a2 * hqd[i] - a3 * hqa[i]
+            hqd_new = hqd[i] + h * ((1 - gam) * hqa[i] + gam * hqa_new)
+            a_i = dofs[i]
+            force_list.append(nst[i] + g[i] - kt[i] * (hq_new - y_new[a_i])
+                              - ct[i] * (hqd_new - yd_new[a_i] + v[i] * dq_new))
+        forces = ca.vertcat(*force_list)
+        extra = (y_new, yd_new, ya_new)
+    qa_new = a0 * (q_new - q) - a2 * qd - a3 * qa
+    qd_new = qd + h * ((1 - gam) * qa + gam * qa_new)
+    # q_new^T (Q V)^T: contiguous rows, one dot per sensor
+    moments = ei_c * inv_s * ca.mtimes(q_new.T, qphi_u.T).T
+    for i in range(n_a):
+        moments = moments + dcorr[i].T * forces[i]
+    if extra:
+        state_next = ca.vertcat(q_new, extra[0], qd_new, extra[1], qa_new, extra[2])
+    else:
+        state_next = ca.vertcat(q_new, qd_new, qa_new)
+    return state_next, forces, moments
 
 
 def crossing_graph(problem: Problem, grid: CrossingGrid) -> CrossingGraph:
