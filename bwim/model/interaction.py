@@ -577,18 +577,19 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
         yv0 = ca.mtimes(vm, a0 * y + a2 * yd + a3 * ya) + ca.mtimes(vc, a1 * y + a4 * yd + a5 * ya)
         pc_v = a1 * y + a4 * yd + a5 * ya
         # scalars: the axles' coupling vectors against the state and each other
-        hq = [ca.dot(vh[i], q) for i in range(n_a)]
-        hqd = [ca.dot(vh[i], qd) for i in range(n_a)]
-        hqa = [ca.dot(vh[i], qa) for i in range(n_a)]
+        pc_b = a1 * q + a4 * qd + a5 * qa                  # the damping predictor, bridge
+        hpc = [ca.dot(vh[i], pc_b) for i in range(n_a)]
         hy = [ca.dot(vh[i], yb0) for i in range(n_a)]
         dy = [ca.dot(vdh[i], yb0) for i in range(n_a)]
-        hb = [[ca.dot(vh[i], bvh[j]) for j in range(n_a)] for i in range(n_a)]
+        hb = [[None] * n_a for _ in range(n_a)]
+        for i in range(n_a):
+            for j in range(i, n_a):                         # H_i^T V A_b^-1 V^T H_j: symmetric
+                hb[i][j] = hb[j][i] = ca.dot(vh[i], bvh[j])
         db = [[ca.dot(vdh[i], bvh[j]) for j in range(n_a)] for i in range(n_a)]
         kz = [kt[i] + a1 * ct[i] for i in range(n_a)]
         cvv = [ct[i] * v[i] for i in range(n_a)]
         # right-hand side: u_i (g_i + c_i u_i^T pred_c) + [H_i N_i; 0]
-        coef = [g[i] + ct[i] * (a1 * hq[i] + a4 * hqd[i] + a5 * hqa[i] - pc_v[dofs[i]])
-                for i in range(n_a)]
+        coef = [g[i] + ct[i] * (hpc[i] - pc_v[dofs[i]]) for i in range(n_a)]
         fb = [coef[j] + nst[j] for j in range(n_a)]        # bridge weights of A_b^-1 V^T H_j
         yv = yv0
         for j in range(n_a):
@@ -616,8 +617,7 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
         for i in range(n_a):
             hq_new = hy[i] + sum(hb[i][j] * wts[j] for j in range(n_a))
             dq_new = dy[i] + sum(db[i][j] * wts[j] for j in range(n_a))
-            hqa_new = a0 * (hq_new - hq[i]) - a2 * hqd[i] - a3 * hqa[i]
-            hqd_new = hqd[i] + h * ((1 - gam) * hqa[i] + gam * hqa_new)
+            hqd_new = a1 * hq_new - hpc[i]      # u'_new = a1 (u_new - u) - a4 u' - a5 u''
             a_i = dofs[i]
             force_list.append(nst[i] + g[i] - kt[i] * (hq_new - y_new[a_i])
                               - ct[i] * (hqd_new - yd_new[a_i] + v[i] * dq_new))
@@ -788,14 +788,14 @@ def _runner(graph: CrossingGraph, backend: str):
 
 def _package(problem, beam, graph, grid, inputs, states, forces, moments, build_time, run_time):
     n, n_b = graph.n, graph.n_b
-    phi = beam.mode_shapes
-    q, qd = states[:n_b], states[n:n + n_b]
+    phi_t = beam.mode_shapes.T
+    rows = states.T                 # one row a step (C order from the compiled backend)
     out = {
         "t": grid.times,
         "axle_positions": inputs.X.T,
         "axle_forces": forces.T,
-        "R": (phi @ q).T,
-        "Rdot": (phi @ qd).T,
+        "R": rows[:, :n_b] @ phi_t,
+        "Rdot": rows[:, n:n + n_b] @ phi_t,
         "Y": states[n_b:n].T,
         "Ydot": states[n + n_b:2 * n].T,
         "moments": moments.T,

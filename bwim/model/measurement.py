@@ -32,6 +32,11 @@ STATIC_ROWS_CACHE = StructureCache("static_moment_rows", maxsize=64)
 static moments that does not depend on where the loads are."""
 
 
+STATIC_PEAK_CACHE = StructureCache("static_peak_moments", maxsize=32)
+"""Static peak moments of a crossing by structure, static loads and axle positions
+(:func:`static_peak_moments`)."""
+
+
 def _static_rows(beam, sensor_positions) -> np.ndarray:
     """``K_b^-1 Q^T`` (the static sagging moment at the sensors per unit nodal load, Eq. 3.54)
     arranged by element, shape (elements, 4, k): entry ``[e, j]`` is the row of element ``e``'s
@@ -77,9 +82,21 @@ def static_peak_moments(problem: Problem, axle_positions=None) -> np.ndarray:
     xs = positions_of(problem, crossing_grid(problem, beam)) if axle_positions is None \
         else np.asarray(axle_positions)
     static = problem.static_axle_loads
-    total = sum(static[i] * static_moments(beam, problem.sensor_positions, xs[:, i])
-                for i in range(xs.shape[1]))
-    return total.max(axis=0)
+
+    def build():
+        total = sum(static[i] * static_moments(beam, problem.sensor_positions, xs[:, i])
+                    for i in range(xs.shape[1]))
+        peak = total.max(axis=0)
+        peak.setflags(write=False)
+        return peak
+
+    # the peak depends on the structure, the static loads and the positions alone: a warm
+    # simulation of the same crossing reads it back (the key holds the positions' bytes)
+    _static_rows(beam, problem.sensor_positions)          # K^-1 Q^T: built once per structure
+    key = (beam.params, tuple(np.atleast_1d(problem.sensor_positions).tolist()),
+           tuple(np.asarray(static, dtype=float).tolist()), xs.shape,
+           np.ascontiguousarray(xs, dtype=float).tobytes())
+    return STATIC_PEAK_CACHE.get_or_build(key, build).copy()
 
 
 def measure(problem: Problem, crossing: dict) -> Record:
