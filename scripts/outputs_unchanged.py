@@ -8,8 +8,14 @@ A refactoring must leave the numbers alone.  Run once before it and once after::
 
 ``compare`` runs everything again into the second folder and checks every ``summary.json``,
 ``loads.csv``, ``fit.csv``, ``truth.csv``, ``measurements.csv`` and the calibrated line to 1e-10
-relative (entries that are wall times are skipped; keys added after the record are allowed).
-It prints one line per file and exits 1 on any difference.
+**relative to each column's peak**: ``|a - b| <= 1e-10 max|column|``, the column a CSV column or
+a JSON list of numbers (a JSON scalar is its own column).  Elementwise relative tolerances are
+meaningless on the near-zero values of a time series (a moment crossing zero), so a change of
+the arithmetic at round-off (another, equivalent order of the same operations) passes, and any
+change of the model does not.  Entries that are wall times are skipped, and so are the few keys
+of :data:`ROUND_OFF_KEYS` (each with the reason); keys added after the record are allowed.  It
+prints one line per file (the worst deviation over the column peak if any) and exits 1 on any
+difference.
 """
 from __future__ import annotations
 
@@ -81,14 +87,23 @@ def _is_time_key(key: str) -> bool:
     return "time" in key or "wall" in key
 
 
-def _close(a, b) -> bool:
+ROUND_OFF_KEYS: dict[str, str] = {}
+"""JSON keys not compared, and why: only quantities that are themselves round-off."""
+
+
+def _close(a, b, scale: float = 0.0) -> bool:
+    """Equal to RTOL relative to ``max(|a|, |b|, scale)`` (``scale``: the column's peak)."""
     if isinstance(a, bool) or isinstance(b, bool) or a is None or b is None or isinstance(a, str):
         return a == b
     if isinstance(a, (int, float)) and isinstance(b, (int, float)):
         if math.isnan(a) and math.isnan(b):
             return True
-        return abs(a - b) <= RTOL * max(abs(a), abs(b), 1e-300) or a == b
+        return abs(a - b) <= RTOL * max(abs(a), abs(b), scale, 1e-300) or a == b
     return False
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def _diff_json(a, b, path="") -> list[str]:
@@ -97,7 +112,7 @@ def _diff_json(a, b, path="") -> list[str]:
         if not isinstance(b, dict):
             return [f"{path}: was a dict"]
         for k, v in a.items():
-            if _is_time_key(k):
+            if _is_time_key(k) or k in ROUND_OFF_KEYS:
                 continue
             if k not in b:
                 out.append(f"{path}/{k}: missing")
@@ -107,6 +122,11 @@ def _diff_json(a, b, path="") -> list[str]:
     if isinstance(a, list):
         if not isinstance(b, list) or len(a) != len(b):
             return [f"{path}: length {len(a)} -> {len(b) if isinstance(b, list) else type(b)}"]
+        if a and all(_is_number(x) for x in a + b):          # a column: its peak is the scale
+            peak = max(abs(x) for x in a + b if not math.isnan(x)) if not all(
+                math.isnan(x) for x in a + b) else 0.0
+            return [f"{path}[{i}]: {x!r} -> {y!r}" for i, (x, y) in enumerate(zip(a, b))
+                    if not _close(x, y, peak)]
         for i, (x, y) in enumerate(zip(a, b)):
             out += _diff_json(x, y, f"{path}[{i}]")
         return out
@@ -122,13 +142,16 @@ def _diff_csv(a: Path, b: Path) -> list[str]:
         return [f"header {ra[0]} -> {rb[0]}"]
     if len(ra) != len(rb):
         return [f"rows {len(ra)} -> {len(rb)}"]
+    fa = [[float(u) for u in row] for row in ra[1:]]
+    fb = [[float(v) for v in row] for row in rb[1:]]
     worst = 0.0
-    for x, y in zip(ra[1:], rb[1:]):
-        for u, v in zip(x, y):
-            fu, fv = float(u), float(v)
-            if fu != fv:
-                worst = max(worst, abs(fu - fv) / max(abs(fu), abs(fv)))
-    return [f"max relative difference {worst:.3g}"] if worst > RTOL else []
+    for c in range(len(ra[0])):
+        col_a, col_b = [row[c] for row in fa], [row[c] for row in fb]
+        peak = max([abs(u) for u in col_a + col_b if not math.isnan(u)] or [0.0])
+        for u, v in zip(col_a, col_b):
+            if u != v and not (math.isnan(u) and math.isnan(v)):
+                worst = max(worst, abs(u - v) / max(peak, 1e-300))
+    return [f"max difference {worst:.3g} of the column's peak"] if worst > RTOL else []
 
 
 def compare(before: Path, after: Path) -> int:
@@ -145,7 +168,8 @@ def compare(before: Path, after: Path) -> int:
         status = "equal" if not msgs else "DIFFERS: " + "; ".join(msgs[:5])
         bad += bool(msgs)
         print(f"{p.relative_to(before)}: {status}")
-    print(f"{len(files)} files compared, {bad} differ (rtol {RTOL:g}, wall times skipped)")
+    print(f"{len(files)} files compared, {bad} differ ({RTOL:g} of each column's peak, wall "
+          f"times skipped)")
     return 1 if bad else 0
 
 
