@@ -13,7 +13,8 @@ a JSON list of numbers (a JSON scalar is its own column).  Elementwise relative 
 meaningless on the near-zero values of a time series (a moment crossing zero), so a change of
 the arithmetic at round-off (another, equivalent order of the same operations) passes, and any
 change of the model does not.  Entries that are wall times are skipped, and so are the few keys
-of :data:`ROUND_OFF_KEYS` (each with the reason); keys added after the record are allowed.  It
+of :data:`SCALE_FLOORS` are compared on the scale of what they are derived from (each with the
+reason); keys added after the record are allowed.  It
 prints one line per file (the worst deviation over the column peak if any) and exits 1 on any
 difference.
 """
@@ -87,8 +88,21 @@ def _is_time_key(key: str) -> bool:
     return "time" in key or "wall" in key
 
 
-ROUND_OFF_KEYS: dict[str, str] = {}
-"""JSON keys not compared, and why: only quantities that are themselves round-off."""
+PERCENT_OF_TRUTH = 100.0
+SCALE_FLOORS: dict[str, float] = {
+    # 100 (N_hat - N) / N (Eq. 3.88) and ||P_hat - P|| / ||P|| 100 (Eq. 3.86): differences of
+    # nearly equal numbers; a round-off change d of the estimate (relative) moves them by 100 d,
+    # so they are compared on the scale of the estimate itself, 100 (percent of the truth):
+    # the same 1e-10 relative check as the estimated weights and loads get
+    "weight_errors_percent": PERCENT_OF_TRUTH,
+    "group_errors_percent": PERCENT_OF_TRUTH,
+    "vehicle_gross_errors_percent": PERCENT_OF_TRUTH,
+    "load_errors_percent": PERCENT_OF_TRUTH,
+    # ||P_k - P_(k-1)|| / ||P_k|| at the last USC iteration: a ratio at round-off level once
+    # converged (1e-16..1e-10), compared on its own scale, 1
+    "usc_delta": 1.0,
+}
+"""JSON keys compared on a scale of at least this (instead of their own peak), and why."""
 
 
 def _close(a, b, scale: float = 0.0) -> bool:
@@ -106,33 +120,32 @@ def _is_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _diff_json(a, b, path="") -> list[str]:
+def _diff_json(a, b, path="", floor=0.0) -> list[str]:
     out = []
     if isinstance(a, dict):
         if not isinstance(b, dict):
             return [f"{path}: was a dict"]
         for k, v in a.items():
-            if _is_time_key(k) or k in ROUND_OFF_KEYS:
+            if _is_time_key(k):
                 continue
             if k not in b:
                 out.append(f"{path}/{k}: missing")
             else:
-                out += _diff_json(v, b[k], f"{path}/{k}")
+                out += _diff_json(v, b[k], f"{path}/{k}", SCALE_FLOORS.get(k, floor))
         return out
     if isinstance(a, list):
         if not isinstance(b, list) or len(a) != len(b):
             return [f"{path}: length {len(a)} -> {len(b) if isinstance(b, list) else type(b)}"]
         if a and all(_is_number(x) for x in a + b):          # a column: its peak is the scale
-            peak = max(abs(x) for x in a + b if not math.isnan(x)) if not all(
-                math.isnan(x) for x in a + b) else 0.0
+            peak = max([abs(x) for x in a + b if not math.isnan(x)] or [0.0])
             return [f"{path}[{i}]: {x!r} -> {y!r}" for i, (x, y) in enumerate(zip(a, b))
-                    if not _close(x, y, peak)]
+                    if not _close(x, y, max(peak, floor))]
         for i, (x, y) in enumerate(zip(a, b)):
-            out += _diff_json(x, y, f"{path}[{i}]")
+            out += _diff_json(x, y, f"{path}[{i}]", floor)
         return out
     if isinstance(a, str) and path.rsplit("/", 1)[-1] in PATH_KEYS:
         return []  # where the run's files were
-    return [] if _close(a, b) else [f"{path}: {a!r} -> {b!r}"]
+    return [] if _close(a, b, floor) else [f"{path}: {a!r} -> {b!r}"]
 
 
 def _diff_csv(a: Path, b: Path) -> list[str]:
