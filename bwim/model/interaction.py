@@ -376,7 +376,10 @@ class CrossingGraph:
         # values there (a symbolic index into a constant table) instead of a dense V^T H product
         phi_full = np.zeros((2 * (beam.elements + 1), n_b))
         phi_full[beam.free_dofs] = beam.unit_mode_shapes
-        modal_table = ca.MX(ca.DM(phi_full.T))      # column k: every mode's value at DOF k
+        flat = phi_full.ravel()                     # row d: every mode's value at DOF d
+        # table k holds DOF 2e + k of element e at 2 n_b e: one index vector serves the four
+        modal_tables = [ca.MX(ca.DM(np.concatenate([flat[k * n_b:], np.zeros(k * n_b)])))
+                        for k in range(4)]
         dof_block = ca.DM(np.arange(n_b))
 
         def coupling(xi):
@@ -388,10 +391,10 @@ class CrossingGraph:
             s = xi / l_e - e
             on = (xi >= 0) * (xi <= beam.span) * inv_s
             shape, slope = element_shapes(s, l_e)                              # Eqs. 3.17, 3.36
-            start = 2 * n_b * e
+            index = 2 * n_b * e + dof_block
             vh = vdh = 0
             for k in range(4):
-                col = modal_table.get(False, start + (k * n_b) + dof_block)
+                col = modal_tables[k].get(False, index)
                 vh = vh + col * (shape[k] * on)
                 vdh = vdh + col * (slope[k] * on)
             return vh, vdh
@@ -538,6 +541,24 @@ class CrossingGraph:
 
 
 
+def _combination(*terms):
+    """sum c x over ``(c, x)`` terms, the ones with c == 0 left out (a5 = 0 for the average
+    acceleration rule)."""
+    out = 0
+    for c, x in terms:
+        if c != 0:
+            out = out + c * x
+    return out
+
+
+def _newmark_update(du, ud, ua, a):
+    """u''_new = a0 du - a2 u' - a3 u'', u'_new = a1 du - a4 u' - a5 u'' with du = u_new - u
+    (Newmark in displacement form, Bathe's a0..a5)."""
+    a0, a1, a2, a3, a4, a5 = a
+    return (a0 * du - _combination((a2, ud), (a3, ua)),
+            a1 * du - _combination((a4, ud), (a5, ua)))
+
+
 def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_s, qphi_u, n_b, n_a,
                 h, a, axles, dcorr):
     """One Newmark step of Eq. 3.50 at its structural cost: O(n_b n_axles + n_axles^3).
@@ -557,7 +578,6 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
     N, A_v^-1)``.  Returns ``(state_next, P, M)``.
     """
     a0, a1, a2, a3, a4, a5 = a
-    gam = NEWMARK_GAMMA
     q, qd, qa = q_all[:n_b], qd_all[:n_b], qa_all[:n_b]
     cq, cqd, cqa = fold[0], fold[1], fold[2]
     yb0 = cq * q + cqd * qd + cqa * qa                    # A_b^-1 (M pred_m + C_0 pred_c), bridge
@@ -574,10 +594,10 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
         n_v = q_all.shape[0] - n_b
         vm, vc = ca.reshape(fold[3], n_v, n_v), ca.reshape(fold[4], n_v, n_v)
         y, yd, ya = q_all[n_b:], qd_all[n_b:], qa_all[n_b:]
-        yv0 = ca.mtimes(vm, a0 * y + a2 * yd + a3 * ya) + ca.mtimes(vc, a1 * y + a4 * yd + a5 * ya)
-        pc_v = a1 * y + a4 * yd + a5 * ya
+        pc_v = _combination((a1, y), (a4, yd), (a5, ya))
+        yv0 = ca.mtimes(vm, a0 * y + a2 * yd + a3 * ya) + ca.mtimes(vc, pc_v)
         # scalars: the axles' coupling vectors against the state and each other
-        pc_b = a1 * q + a4 * qd + a5 * qa                  # the damping predictor, bridge
+        pc_b = _combination((a1, q), (a4, qd), (a5, qa))   # the damping predictor, bridge
         hpc = [ca.dot(vh[i], pc_b) for i in range(n_a)]
         hy = [ca.dot(vh[i], yb0) for i in range(n_a)]
         dy = [ca.dot(vdh[i], yb0) for i in range(n_a)]
@@ -610,8 +630,7 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
         y_new = yv
         for j in range(n_a):
             y_new = y_new + vinv[:, dofs[j]] * t[j]
-        ya_new = a0 * (y_new - y) - a2 * yd - a3 * ya
-        yd_new = yd + h * ((1 - gam) * ya + gam * ya_new)
+        ya_new, yd_new = _newmark_update(y_new - y, yd, ya, a)
         # axle forces (Eq. 3.47) from the same scalars: u_i^T u_new, u_i^T u'_new, w_i^T u_new
         force_list = []
         for i in range(n_a):
@@ -623,8 +642,7 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
                               - ct[i] * (hqd_new - yd_new[a_i] + v[i] * dq_new))
         forces = ca.vertcat(*force_list)
         extra = (y_new, yd_new, ya_new)
-    qa_new = a0 * (q_new - q) - a2 * qd - a3 * qa
-    qd_new = qd + h * ((1 - gam) * qa + gam * qa_new)
+    qa_new, qd_new = _newmark_update(q_new - q, qd, qa, a)
     # q_new^T (Q V)^T: contiguous rows, one dot per sensor
     moments = ei_c * inv_s * ca.mtimes(q_new.T, qphi_u.T).T
     for i in range(n_a):
