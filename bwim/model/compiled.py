@@ -1,8 +1,9 @@
 """The crossing chunk as compiled C: CasADi code generation, the machine's C compiler, ctypes.
 
 The default backend (``[simulation] backend = "auto"``) when a C compiler is on PATH; ``"compiled"``
-asks for it explicitly, ``"casadi"`` for the MX graph alone.  The chunk Function of
-:class:`bwim.model.interaction.CrossingGraph` (``CHUNK_STEPS`` Newmark steps) is generated as C
+asks for it explicitly, ``"casadi"`` for the MX graph alone.  A chunk of ``CHUNK_STEPS`` calls of
+the Newmark step of :class:`bwim.model.interaction.CrossingGraph` (:func:`_with_constant_columns`)
+is generated as C
 by ``casadi.CodeGenerator``, compiled once per structure with ``cc -O3`` into a shared library
 kept in a cache folder (named by a hash of the generated code, the flags and the CPU, so a rebuild
 of the same structure, in this process or a later one, costs no compilation), and called through ctypes

@@ -25,8 +25,10 @@ Newmark average acceleration (gamma = 1/2, beta = 1/4), displacement form, no it
 bridge is written in its mass-normalised modal coordinates ``R = V q`` with **all** FE modes
 kept (an exact change of basis, not a truncation), so the constant part of the effective
 stiffness is diagonal for the bridge and 4x4 for the vehicle; the moving rank-``n_axles`` part is
-handled by the Woodbury identity.  One step costs O(n_dof^2) for ``V^T H`` instead of the
-O(n_dof^3) of a dense solve.
+handled by the Woodbury identity with an ``n_axles x n_axles`` system.  ``V^T H(x)`` reads only
+the four DOFs of the element under the axle, and every inner product the Woodbury solve and the
+axle forces need is formed once as a scalar (:func:`_modal_step`), so one step costs
+O(n_b n_axles^2 + n_axles^3) instead of the O(n_dof^3) of a dense solve.
 
 The step is a CasADi Function of the state, the axle positions and the road inputs, and of a
 vector of constants derived from the parameters; the crossing is one CasADi Function over time
