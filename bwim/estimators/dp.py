@@ -483,11 +483,14 @@ def evaluate_lambda(model: StateSpaceModel, stages: Stages, moments, lam: float,
     return LambdaPoint(float(lam), float(res), sol, float(trace), float(gcv))
 
 
-SPECTRAL_GRID_MAX_UNKNOWNS = 1000
+SPECTRAL_GRID_MAX_UNKNOWNS = 2500
 """Up to this many unknown loads :func:`evaluate_lambda_grid` evaluates the whole grid from one
 SVD of the stacked system.  The SVD's cost grows as the cube of the unknowns, the DP's as their
-number (``O(N n^2)`` a lambda): on the bundled problems the SVD was several times faster at 400
-and 600 unknowns, slightly at 834 and no faster at 1200."""
+number (``O(N n^2)`` a lambda).  Measured, DP+USC with GCV on the reference bridge (all modes, 25
+lambdas, quiet machine): 1200 unknowns (10 m/s, 200 Hz) 1.33 s against 16.3 s by the DP, 1499
+(8 m/s at 200 Hz; 20 m/s at 500 Hz) 2.5-2.8 s against 17-19 s; extrapolated by the cube, the two
+meet near 4000 (3000 unknowns at 1 kHz: ~21 s against ~35 s), and the stacked system of 2500
+unknowns holds ~75 MB."""
 
 
 @single_threaded
