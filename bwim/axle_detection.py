@@ -57,6 +57,7 @@ import numpy as np
 from scipy.optimize import nnls
 from scipy.signal import find_peaks
 
+from bwim.influence import closed_form_values
 from bwim.trust import noise_sigma
 from bwim.validation import check_positive, shown
 
@@ -170,14 +171,6 @@ class AxleDetection:
 
 
 # --------------------------------------------------------------------------- the deconvolution
-def _lines(x, span, positions) -> np.ndarray:
-    """Closed-form static influence lines IL_j(x) of the simply supported span [m], (n, k)."""
-    x = np.asarray(x, dtype=float)[..., None]
-    xj = np.asarray(positions, dtype=float)
-    il = np.where(x < xj, x * (span - xj) / span, xj * (span - x) / span)
-    return np.where((x >= 0) & (x <= span), il, 0.0)
-
-
 class _Deconvolution:
     """The event's moments on a decimated grid and the non-negative impulse train at a speed."""
 
@@ -196,8 +189,8 @@ class _Deconvolution:
         grid = np.arange(self.t[0] - self.span / v, self.t[-1] + 0.5 * self.dt, self.dt)
         # A[j n, m] = w_j IL_j(v (t_n - T_m)): unit axle passing x = 0 at T_m
         arg = v * (self.t[:, None] - grid[None, :])
-        A = np.vstack([self.w[j] * _lines(arg, self.span, [xj])[..., 0]
-                       for j, xj in enumerate(self.x)])
+        il = closed_form_values(arg.ravel(), self.span, self.x).reshape(arg.shape + (len(self.x),))
+        A = np.vstack([self.w[j] * il[..., j] for j in range(len(self.x))])
         p, r = nnls(A, self.b, maxiter=50 * grid.size)
         out = (grid, p, float(r))
         self.cache[v] = out

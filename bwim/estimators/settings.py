@@ -163,6 +163,17 @@ def _check_options(name: str, value):
     return copy.deepcopy(value)        # the settings own their copy
 
 
+def _check_record_model(settings) -> None:
+    """The state-space record model's fields shared by Method II and the LFM (``modes``,
+    ``static_correction``, ``load_position``, ``coordinates``), checked and normalised."""
+    if not _is_whole(settings.modes) or settings.modes < 0:
+        raise ValueError(f"identification.modes must be a non-negative integer, got {shown(settings.modes)}")
+    _set(settings, "modes", int(settings.modes))
+    _set(settings, "static_correction", check_bool("static_correction", settings.static_correction))
+    check_choice("load_position", settings.load_position, LOAD_POSITIONS)
+    check_choice("coordinates", settings.coordinates, COORDINATES)
+
+
 def _set(obj, name, value):
     object.__setattr__(obj, name, value)
 
@@ -265,12 +276,7 @@ class MethodTwoSettings:
     def __post_init__(self):
         _set(self, "regularization", check_lambda(self.regularization))
         _set(self, "lambda_grid", check_lambda_grid(self.lambda_grid))
-        if not _is_whole(self.modes) or self.modes < 0:
-            raise ValueError(f"identification.modes must be a non-negative integer, got {shown(self.modes)}")
-        _set(self, "modes", int(self.modes))
-        _set(self, "static_correction", check_bool("static_correction", self.static_correction))
-        check_choice("load_position", self.load_position, LOAD_POSITIONS)
-        check_choice("coordinates", self.coordinates, COORDINATES)
+        _check_record_model(self)
 
 
 @dataclass(frozen=True)
@@ -452,12 +458,7 @@ class LFMSettings:
     hyperparameters: tuple | None = _setting(None, toml="lfm_hyperparameters")
 
     def __post_init__(self):
-        if not _is_whole(self.modes) or self.modes < 0:
-            raise ValueError(f"identification.modes must be a non-negative integer, got {shown(self.modes)}")
-        _set(self, "modes", int(self.modes))
-        _set(self, "static_correction", check_bool("static_correction", self.static_correction))
-        check_choice("load_position", self.load_position, LOAD_POSITIONS)
-        check_choice("coordinates", self.coordinates, COORDINATES)
+        _check_record_model(self)
         comps = (self.components,) if isinstance(self.components, str) else self.components
         try:
             comps = tuple(comps)
