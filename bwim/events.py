@@ -6,7 +6,7 @@ a record of any length, read in chunks (a measurements file through
 
 1. **Baseline and noise** over fixed blocks of ``block`` seconds of samples (independent of the
    reading chunks).  In each block and gauge: a drift slope, the mode of the slopes between
-   samples half a block apart, and a level at the block's centre, the mode of the samples with
+   samples half a block apart and of the outer quarters' end pairs, and a level at the block's centre, the mode of the samples with
    that slope removed; both again from the quiet samples (within 3 noise sigma of that line)
    only (:func:`_block_line`); then each block takes the median of its 2K+1 neighbours' slopes and
    of their levels carried to its centre along that slope (robust to blocks full of traffic;
@@ -225,20 +225,26 @@ def _block_line(t: np.ndarray, z: np.ndarray, sigma: np.ndarray, iterations: int
     tc = float(np.median(t))
     h = n // 2
     slope, level = np.zeros(k), np.zeros(k)
-    dt_pairs = (t[h:2 * h] - t[:h]) if h >= 1 else None
+    # pairs (a, b): half a block apart, and the end pairs (i, n-1-i) of the outer quarters, which
+    # are both quiet when one vehicle fills the middle half of a block (a short record's only
+    # block: no lag-h pair is quiet then)
+    q = n // 4
+    a = np.concatenate([np.arange(h), np.arange(q)]).astype(int)
+    b = np.concatenate([np.arange(h) + h, n - 1 - np.arange(q)]).astype(int)
+    dt_pairs = (t[b] - t[a]) if h >= 1 else None
     for j in range(k):
         if h >= 1:          # quiet pairs' slopes crowd within sqrt(2) sigma / dt of the drift
-            slope[j] = _densest((z[h:2 * h, j] - z[:h, j]) / dt_pairs,
-                                2.0 * math.sqrt(2.0) * sigma[j] / float(np.median(dt_pairs)))
+            slope[j] = _densest((z[b, j] - z[a, j]) / dt_pairs,
+                                2.0 * math.sqrt(2.0) * sigma[j] / float(t[2 * h - 1] - t[h - 1]))
         level[j] = _densest(z[:, j] - slope[j] * (t - tc), 2.0 * sigma[j])
     for _ in range(iterations):
         r = z - level[None, :] - slope[None, :] * (t - tc)[:, None]
         quiet = np.abs(r) <= QUIET * sigma[None, :]
         for j in range(k):
             if h >= 1:
-                ok = quiet[:h, j] & quiet[h:2 * h, j]
+                ok = quiet[a, j] & quiet[b, j]
                 if ok.any():
-                    slope[j] = np.median((z[h:2 * h, j] - z[:h, j])[ok] / dt_pairs[ok])
+                    slope[j] = np.median((z[b, j] - z[a, j])[ok] / dt_pairs[ok])
             q = quiet[:, j] if quiet[:, j].any() else np.ones(n, dtype=bool)
             level[j] = np.median(z[q, j] - slope[j] * (t[q] - tc))
     return tc, slope, level
