@@ -74,7 +74,11 @@ class AxleDetectionSettings:
         largest.
     min_spacing : closest axles [m].
     max_spacing : larger gaps between axles separate vehicles [m].
-    max_rows : samples per gauge of the deconvolution (the event is decimated to at most this).
+    max_rows : means per gauge of a deconvolution (the event is averaged down to at most this).
+    scan_rows : means per gauge of the coarse speed scan.
+    search_step, grid_step : travel [m] per mean of the speed search's and of the final
+        deconvolution (the impulses' grid).
+    speed_tolerance : the speed search stops within this fraction of the speed.
     """
 
     min_speed: float = 5.0
@@ -85,14 +89,19 @@ class AxleDetectionSettings:
     min_spacing: float = 0.8
     max_spacing: float = 12.0
     max_rows: int = 400
+    scan_rows: int = 48
+    search_step: float = 0.5
+    grid_step: float = 0.25
+    speed_tolerance: float = 0.002
 
     def __post_init__(self):
-        for name in ("min_speed", "max_speed", "threshold", "min_spacing", "max_spacing"):
+        for name in ("min_speed", "max_speed", "threshold", "min_spacing", "max_spacing",
+                     "search_step", "grid_step", "speed_tolerance"):
             check_positive(f"axle_detection.{name}", getattr(self, name))
         if not self.max_speed > self.min_speed:
             raise ValueError(f"axle_detection.max_speed = {self.max_speed!r} must exceed "
                              f"axle_detection.min_speed = {self.min_speed!r}")
-        for name, low in (("speeds", 3), ("max_rows", 16)):
+        for name, low in (("speeds", 3), ("max_rows", 16), ("scan_rows", 8)):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < low:
                 raise ValueError(f"axle_detection.{name} must be an integer >= {low}, got {shown(value)}")
@@ -172,49 +181,92 @@ class AxleDetection:
 
 # --------------------------------------------------------------------------- the deconvolution
 class _Deconvolution:
-    """The event's moments on a decimated grid and the non-negative impulse train at a speed."""
+    """The event's moments as means of ``step`` samples and the non-negative impulse train of
+    axle passages at x = 0 at a trial speed, on the means' time grid.
 
-    def __init__(self, t, z, x, span, sigma, settings):
-        step = max(1, int(math.ceil(t.size / settings.max_rows)))
-        self.t, self.z = t[::step], z[::step]
+    A mean of ``step`` white-noise samples has sigma_j / sqrt(step): the rows are weighted by
+    sqrt(step) / sigma_j (Eq. 3.55's B), so the residual is in noise units whatever ``step``.
+    The impulses lie on the rows' grid, so the matrix is a convolution (Toeplitz in each gauge)
+    built from one evaluation of the influence lines per lag.  An impulse may start up to
+    ``0.2 L / v`` before the event and end its crossing up to ``0.2 L / v`` after it: the event
+    holds every crossing (:mod:`bwim.events` pads it), and impulses off the ends, seen by a few
+    rows only through small moments, would absorb the ends' baseline error."""
+
+    def __init__(self, t, z, x, span, sigma, step: int):
+        step = max(1, int(step))
+        n = (t.size // step) * step
+        self.t = t[:n].reshape(-1, step).mean(axis=1)
+        zz = z[:n].reshape(-1, step, z.shape[1]).mean(axis=1)
+        self.w = math.sqrt(step) / sigma
+        self.b = (zz * self.w).T.ravel()
+        self.dt = float(t[step] - t[0]) if t.size > step else float(t[-1] - t[0])
         self.x, self.span = x, span
-        self.w = 1.0 / sigma                                       # 1/sigma_j: Eq. 3.55's B
-        self.b = (self.z * self.w).T.ravel()
-        self.dt = float(self.t[1] - self.t[0])
-        self.cache = {}
+        self.evaluations = 0
 
     def solve(self, v: float):
-        if v in self.cache:
-            return self.cache[v]
-        grid = np.arange(self.t[0] - self.span / v, self.t[-1] + 0.5 * self.dt, self.dt)
-        # A[j n, m] = w_j IL_j(v (t_n - T_m)): unit axle passing x = 0 at T_m
-        arg = v * (self.t[:, None] - grid[None, :])
-        il = closed_form_values(arg.ravel(), self.span, self.x).reshape(arg.shape + (len(self.x),))
-        A = np.vstack([self.w[j] * il[..., j] for j in range(len(self.x))])
-        p, r = nnls(A, self.b, maxiter=50 * grid.size)
-        out = (grid, p, float(r))
-        self.cache[v] = out
-        return out
+        """(impulse times [s], impulses [N], residual norm) at speed ``v``."""
+        self.evaluations += 1
+        n, per_step = self.t.size, v * self.dt
+        crossing = self.span / per_step                                 # L / v in steps
+        lo = -int(math.floor(0.2 * crossing))
+        hi = max(lo + 1, int(math.ceil(n - 1 - 0.8 * crossing)))
+        cols = np.arange(lo, hi + 1)
+        lags = np.arange(-(hi + 1), n - lo + 1)                         # row - column
+        il = closed_form_values(lags * per_step, self.span, self.x)     # (lags, k)
+        index = np.arange(n)[:, None] - cols[None, :] - lags[0]
+        A = np.vstack([self.w[j] * il[index, j] for j in range(len(self.x))])
+        p, r = nnls(A, self.b, maxiter=20 * cols.size)
+        return self.t[0] + cols * self.dt, p, float(r)
 
     def residual(self, v: float) -> float:
         return self.solve(v)[2]
 
 
-def _best_speed(dec, lo, hi, n):
-    """The speed of least residual: a geometric grid, then golden section in the best bracket."""
-    speeds = np.geomspace(lo, hi, n)
-    res = [dec.residual(float(v)) for v in speeds]
+def _centroid_speed(t, z, x, span):
+    """A first speed from the centroids in time of the gauges' (positive) moments.
+
+    Under one axle at speed v passing x = 0 at T the moment at x_j is the triangle IL_j(v (t -
+    T)) over [0, L], whose centroid is at (L + x_j) / 3: the centroid time of gauge j is
+    T_c + (L + x_j) / (3 v), with T_c the load-weighted mean of the axle times, for any axle
+    loads.  v is the slope of a straight line through (x_j, t_j).  Dynamic loads, vibration and a
+    baseline error move it by a few per cent; NaN when the gauges do not tell."""
+    w = np.clip(z, 0.0, None)
+    mass = w.sum(axis=0)
+    if x.size < 2 or np.ptp(x) <= 0 or np.any(mass <= 0):
+        return math.nan
+    tc = (w * t[:, None]).sum(axis=0) / mass
+    slope = np.polyfit(x, tc, 1)[0]
+    return 1.0 / (3.0 * slope) if slope > 0 else math.nan
+
+
+def _best_speed(t, z, x, span, sigma, settings):
+    """The speed of least residual.  A scan of ``speeds`` geometric points (and the centroid
+    speed) on a coarse grid of about ``scan_rows`` means per gauge, then a bounded Brent search
+    (parabolic steps: the residual is smooth in v) between the best point's neighbours on a grid
+    of ``search_step`` metres at that speed, to ``speed_tolerance``."""
+    from scipy.optimize import minimize_scalar
+
+    dt0 = float(t[1] - t[0])
+    coarse = _Deconvolution(t, z, x, span, sigma, max(1, t.size // settings.scan_rows))
+    speeds = list(np.geomspace(settings.min_speed, settings.max_speed, int(settings.speeds)))
+    vc = _centroid_speed(t, z, x, span)
+    if settings.min_speed < vc < settings.max_speed:
+        speeds = sorted(speeds + [vc])
+    res = [coarse.residual(float(v)) for v in speeds]
     i = int(np.argmin(res))
-    a, b = float(speeds[max(i - 1, 0)]), float(speeds[min(i + 1, n - 1)])
-    g = (math.sqrt(5) - 1) / 2
-    c, d = b - g * (b - a), a + g * (b - a)
-    for _ in range(14):
-        if dec.residual(c) < dec.residual(d):
-            b = d
-        else:
-            a = c
-        c, d = b - g * (b - a), a + g * (b - a)
-    return 0.5 * (a + b)
+    a, b = float(speeds[max(i - 1, 0)]), float(speeds[min(i + 1, len(speeds) - 1)])
+    v = float(speeds[i])
+    step = _step(t.size, dt0, v, settings.search_step, settings.max_rows)
+    fine = _Deconvolution(t, z, x, span, sigma, step)
+    out = minimize_scalar(fine.residual, bounds=(a, b), method="bounded",
+                          options={"xatol": settings.speed_tolerance * v})
+    evaluations = coarse.evaluations + fine.evaluations
+    return float(out.x), evaluations
+
+
+def _step(n, dt0, v, metres, max_rows):
+    """Samples per mean: ``metres`` of travel at ``v``, at most ``max_rows`` means."""
+    return max(1, int(round(metres / (v * dt0))), int(math.ceil(n / max_rows)))
 
 
 def _axles(grid, p, speed, settings):
@@ -286,8 +338,9 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
     snr = float(np.max(np.abs(_moving_mean(z, 9)) / sig[None, :]))
     if snr < settings.threshold * 3:
         return empty
-    dec = _Deconvolution(t, z, x, span, sig, settings)
-    speed = _best_speed(dec, settings.min_speed, settings.max_speed, int(settings.speeds))
+    speed, _ = _best_speed(t, z, x, span, sig, settings)
+    dec = _Deconvolution(t, z, x, span, sig, _step(t.size, float(t[1] - t[0]), speed,
+                                                    settings.grid_step, settings.max_rows))
     grid, p, r = dec.solve(speed)
     times, loads = _axles(grid, p, speed, settings)
     if times.size == 0:
