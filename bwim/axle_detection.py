@@ -85,7 +85,7 @@ class AxleDetectionSettings:
     max_speed: float = 50.0
     speeds: int = 16
     threshold: float = 6.0
-    relative_threshold: float = 0.15
+    relative_threshold: float = 0.25
     min_spacing: float = 0.8
     max_spacing: float = 12.0
     max_rows: int = 400
@@ -222,6 +222,7 @@ class _Deconvolution:
         return self.solve(v)[2]
 
 
+
 def _centroid_speed(t, z, x, span):
     """A first speed from the centroids in time of the gauges' (positive) moments.
 
@@ -241,11 +242,10 @@ def _centroid_speed(t, z, x, span):
 
 def _best_speed(t, z, x, span, sigma, settings):
     """The speed of least residual.  A scan of ``speeds`` geometric points (and the centroid
-    speed) on a coarse grid of about ``scan_rows`` means per gauge, then a bounded Brent search
-    (parabolic steps: the residual is smooth in v) between the best point's neighbours on a grid
-    of ``search_step`` metres at that speed, to ``speed_tolerance``."""
-    from scipy.optimize import minimize_scalar
-
+    speed) on a coarse grid of about ``scan_rows`` means per gauge; then, on a grid of
+    ``search_step`` metres at that speed, 9 even speeds between the best point's neighbours and
+    5 within 2 ``max(speed_tolerance, 1 %)`` of the parabola's vertex, each fitted by a
+    parabola (:func:`_parabola_scan`).  Returns (speed [m/s], NNLS solves)."""
     dt0 = float(t[1] - t[0])
     coarse = _Deconvolution(t, z, x, span, sigma, max(1, t.size // settings.scan_rows))
     speeds = list(np.geomspace(settings.min_speed, settings.max_speed, int(settings.speeds)))
@@ -256,12 +256,26 @@ def _best_speed(t, z, x, span, sigma, settings):
     i = int(np.argmin(res))
     a, b = float(speeds[max(i - 1, 0)]), float(speeds[min(i + 1, len(speeds) - 1)])
     v = float(speeds[i])
-    step = _step(t.size, dt0, v, settings.search_step, settings.max_rows)
-    fine = _Deconvolution(t, z, x, span, sigma, step)
-    out = minimize_scalar(fine.residual, bounds=(a, b), method="bounded",
-                          options={"xatol": settings.speed_tolerance * v})
-    evaluations = coarse.evaluations + fine.evaluations
-    return float(out.x), evaluations
+    fine = _Deconvolution(t, z, x, span, sigma, _step(t.size, dt0, v, settings.search_step,
+                                                      settings.max_rows))
+    v = _parabola_scan(fine, a, b, 9)
+    for h in (0.01, 0.0025):
+        v = _parabola_scan(fine, v * (1 - 2 * h), v * (1 + 2 * h), 5)
+    return v, coarse.evaluations + fine.evaluations
+
+
+def _parabola_scan(dec, a, b, n):
+    """The vertex of the parabola through the least residual of ``n`` even speeds in [a, b]
+    and its two neighbours each side (least squares): the residual near its minimum is flat
+    and jittered by the grid, so a fit over several points is steadier than a line search."""
+    speeds = np.linspace(a, b, n)
+    res = np.array([dec.residual(float(v)) for v in speeds])
+    i = int(np.argmin(res))
+    sl = slice(max(0, i - 2), min(n, i + 3))
+    c = np.polyfit(speeds[sl] - speeds[i], res[sl], 2)
+    if c[0] <= 0:
+        return float(speeds[i])
+    return float(np.clip(speeds[i] - c[1] / (2 * c[0]), speeds[sl][0], speeds[sl][-1]))
 
 
 def _step(n, dt0, v, metres, max_rows):
@@ -270,25 +284,26 @@ def _step(n, dt0, v, metres, max_rows):
 
 
 def _axles(grid, p, speed, settings):
-    """Axle times and loads from the impulse train: mass within +-min_spacing/2 of each peak of
-    the train smoothed over min_spacing/2, peaks at least min_spacing apart."""
-    dt = grid[1] - grid[0]
-    half = max(1, int(round(0.25 * settings.min_spacing / speed / dt)))
-    smooth = np.convolve(p, np.ones(2 * half + 1), mode="same")
-    if not np.any(smooth > 0):
+    """Axle times and loads from the impulse train: clusters of impulses merged closest first
+    while their centres (of mass) are less than ``min_spacing`` apart, then those lighter than
+    ``relative_threshold`` of the heaviest dropped.  Returns (times [s], loads [N])."""
+    keep = np.flatnonzero(p > 0)
+    mass = p[keep].astype(float)
+    centre = grid[keep].astype(float)
+    gap = settings.min_spacing / speed
+    while mass.size > 1:
+        d = np.diff(centre)
+        i = int(np.argmin(d))
+        if d[i] >= gap:
+            break
+        m = mass[i] + mass[i + 1]
+        centre[i] = (mass[i] * centre[i] + mass[i + 1] * centre[i + 1]) / m
+        mass[i] = m
+        mass, centre = np.delete(mass, i + 1), np.delete(centre, i + 1)
+    if mass.size == 0:
         return np.zeros(0), np.zeros(0)
-    height = settings.relative_threshold * float(np.max(smooth))
-    peaks, _ = find_peaks(np.r_[0.0, smooth, 0.0], height=height,
-                          distance=max(1, int(settings.min_spacing / speed / dt)))
-    peaks = peaks - 1
-    times, loads = [], []
-    for i in peaks:
-        sel = slice(max(0, i - 2 * half), i + 2 * half + 1)
-        m = float(np.sum(p[sel]))
-        if m > 0:
-            times.append(float(np.sum(p[sel] * grid[sel]) / m))
-            loads.append(m)
-    return np.array(times), np.array(loads)
+    big = mass >= settings.relative_threshold * float(np.max(mass))
+    return centre[big], mass[big]
 
 
 # --------------------------------------------------------------------------- the detection
