@@ -214,7 +214,7 @@ class _Deconvolution:
         lags = np.arange(-(hi + 1), n - lo + 1)                         # row - column
         il = closed_form_values(lags * per_step, self.span, self.x)     # (lags, k)
         index = np.arange(n)[:, None] - cols[None, :] - lags[0]
-        A = np.vstack([self.w[j] * il[index, j] for j in range(len(self.x))])
+        A = (il[index] * self.w[None, None, :]).transpose(2, 0, 1).reshape(-1, cols.size)
         p, r = nnls(A, self.b, maxiter=20 * cols.size)
         return self.t[0] + cols * self.dt, p, float(r)
 
@@ -255,10 +255,9 @@ def _best_speed(t, z, x, span, sigma, settings):
     res = [coarse.residual(float(v)) for v in speeds]
     i = int(np.argmin(res))
     a, b = float(speeds[max(i - 1, 0)]), float(speeds[min(i + 1, len(speeds) - 1)])
-    v = float(speeds[i])
-    fine = _Deconvolution(t, z, x, span, sigma, _step(t.size, dt0, v, settings.search_step,
-                                                      settings.max_rows))
-    v = _parabola_scan(fine, a, b, 9)
+    fine = _Deconvolution(t, z, x, span, sigma, _step(t.size, dt0, float(speeds[i]),
+                                                      settings.search_step, settings.max_rows))
+    v = _parabola_scan(fine, a, b, 7)
     for h in (0.01, 0.0025):
         v = _parabola_scan(fine, v * (1 - 2 * h), v * (1 + 2 * h), 5)
     return v, coarse.evaluations + fine.evaluations

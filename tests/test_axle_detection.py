@@ -116,3 +116,73 @@ def test_the_axle_detectors_key_is_read():
 def test_settings_are_validated():
     with pytest.raises(ValueError, match="max_speed"):
         AxleDetectionSettings(min_speed=30.0, max_speed=20.0)
+
+
+@pytest.fixture(scope="module")
+def slow_3s2():
+    p = problem([veh("three_s_two", 10.0)], duration=8.5)
+    return p, simulate_traffic(p)
+
+
+def test_a_3s2_at_10_m_s_on_a_smooth_road_is_found(slow_3s2):
+    # its 4.3 s crossing fills the middle half of the 8.5 s record: the events' baseline once
+    # took a drift of -2.8e5 N m/s from pairs half a record apart, none of them quiet
+    p, rec = slow_3s2
+    truth = traffic_vehicles(p)[0]
+    (v,) = [v for _, a in detect_record(rec, find_events(rec), SPAN, p.sensor_positions,
+                                        p.axle_detectors) for v in a.vehicles]
+    assert v.axles == 5
+    assert abs(v.speed_m_s / 10.0 - 1) < 0.01
+    assert abs(v.entry_time_s - truth.entry_time) < 0.01
+    assert np.all(np.abs(np.array(v.spacings_m) - truth.spacings) < 0.1)
+
+
+def test_a_short_record_with_one_vehicle_in_its_middle_has_the_baseline_of_its_quiet_ends(slow_3s2):
+    # truth: the simulated record has no offset or drift, so the baseline is the added line
+    p, rec = slow_3s2
+    drift = 2e4 + 3e3 * rec.t[:, None]                              # N m, N m/s
+    moved = Record(t=rec.t, measured_moments=rec.measured_moments + drift,
+                   sensor_positions=rec.sensor_positions)
+    found = find_events(moved)
+    sigma = np.array(found.noise_sigma)
+    assert np.all(np.abs(found.baseline(rec.t) - drift) < 3 * sigma)
+    (ev,) = found.events
+    assert ev.start <= 2.0 and ev.end >= 2.0 + (SPAN + 13.4) / 10.0
+
+
+def test_impulses_are_kept_off_the_event_ends():
+    # an impulse just before the event reaches only its first samples with a tiny moment: it
+    # took 3e17 N on this record and the threshold then left no axle
+    p = problem([veh("two_axle", 10.0)], duration=8.5)
+    (v,) = detected(p)
+    assert v.axles == 2
+    assert max(v.axle_loads_N) < 2e5
+
+
+@pytest.mark.parametrize("name,off", [("two_axle", 0), ("three_axle_rigid", 1)])
+def test_at_30_m_s_on_iso_a_with_detectors_light_clusters_are_no_axles(name, off):
+    # dynamic loads and vibration leave light clusters (they gave 4/2 and 6/3): merged or dropped
+    p = problem([veh(name, 30.0)], road="ISO-A", duration=5.5)
+    truth = traffic_vehicles(p)[0]
+    (v,) = detected(p)
+    assert abs(v.axles - truth.axles) <= off
+    assert abs(v.speed_m_s / 30.0 - 1) < 0.02
+    assert abs(v.entry_time_s - truth.entry_time) < 0.02
+
+
+def test_the_centroid_speed_is_exact_for_static_triangles():
+    # closed form: every gauge's moment a sum of static triangles (Eq. 3.56) of two axles
+    from bwim.axle_detection import _centroid_speed
+    from bwim.influence import closed_form_values
+
+    x = np.array([1.0, 7.5, 15.0, 22.5, 29.0])
+    t = np.arange(0.0, 6.0, 1e-4)
+    v = 17.0
+    z = sum(P * closed_form_values(v * (t - T), SPAN, x) for P, T in ((9e4, 1.0), (6e4, 1.3)))
+    assert abs(_centroid_speed(t, z, x, SPAN) / v - 1) < 1e-6
+
+
+def test_settings_of_the_search_are_validated():
+    for kw in ({"grid_step": 0.0}, {"search_step": -1.0}, {"scan_rows": 4}):
+        with pytest.raises(ValueError, match="axle_detection." + next(iter(kw))):
+            AxleDetectionSettings(**kw)
