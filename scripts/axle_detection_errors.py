@@ -6,7 +6,7 @@ detectors at 1 m and L - 1 m) a one-vehicle traffic record (200 Hz, 10 elements)
 its events found and the vehicles detected; printed: vehicles found, axle count right?, speed
 error [%], entry time error [ms], the largest spacing error [m] of the spacings >= 2.5 m and of
 the shorter ones (when the count is right), the fit residual [noise units] and the detection's
-time per event [s] (events found and axles detected, the simulation excluded); the summary rows
+wall and CPU time per event [s] (events found and axles detected, the simulation excluded); the summary rows
 give the medians and maxima, and the load average at start and end.
 
 Run:  PYTHONPATH=$PWD python scripts/axle_detection_errors.py [--fs 200] [--noise 0.02 0.05]
@@ -54,7 +54,7 @@ def main():
     args = ap.parse_args()
     print(f"load average at start: {os.getloadavg()[0]:.1f}")
     print(f"{'vehicle':16s} {'v':>4s} {'road':6s} {'Ep':>4s} {'det':>3s} | {'n':>2s} {'axles':>5s} "
-          f"{'dv %':>6s} {'dT ms':>6s} {'dS>=2.5':>7s} {'dS<2.5':>7s} {'res':>5s} {'s/ev':>5s}")
+          f"{'dv %':>6s} {'dT ms':>6s} {'dS>=2.5':>7s} {'dS<2.5':>7s} {'res':>5s} {'s/ev':>5s} {'cpu':>5s}")
     rows = []
     for noise in args.noise:
         for name in args.vehicles:
@@ -64,16 +64,17 @@ def main():
                         p = problem(name, speed, road, det, args.fs, noise)
                         truth = traffic_vehicles(p)[0]
                         rec = simulate_traffic(p)
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         events = find_events(rec)
                         found = [v for _, a in detect_record(rec, events, SPAN,
                                                              p.sensor_positions, p.axle_detectors)
                                  for v in a.vehicles]
                         el = (time.perf_counter() - t0) / max(1, len(events))
+                        cpu = (time.process_time() - c0) / max(1, len(events))
                         line = f"{name:16s} {speed:4.0f} {road:6s} {noise:4.2f} {int(det):3d} | {len(found):2d} "
                         if not found:
                             print(line + "  none", flush=True)
-                            rows.append((det, False, np.nan, np.nan, np.nan, np.nan, el))
+                            rows.append((det, False, np.nan, np.nan, np.nan, np.nan, el, cpu))
                             continue
                         v = found[0]
                         ok = v.axles == truth.axles
@@ -84,9 +85,9 @@ def main():
                             sp, e = np.array(truth.spacings), np.abs(np.array(v.spacings_m) - truth.spacings)
                             long_e = float(np.max(e[sp >= 2.5])) if np.any(sp >= 2.5) else np.nan
                             short_e = float(np.max(e[sp < 2.5])) if np.any(sp < 2.5) else np.nan
-                        rows.append((det, ok and len(found) == 1, dv, dT, long_e, short_e, el))
+                        rows.append((det, ok and len(found) == 1, dv, dT, long_e, short_e, el, cpu))
                         print(line + f"{v.axles:2d}/{truth.axles:<2d} {dv:+6.2f} {dT:+6.1f} {long_e:7.2f} "
-                              f"{short_e:7.2f} {v.fit_residual:5.1f} {el:5.2f}", flush=True)
+                              f"{short_e:7.2f} {v.fit_residual:5.1f} {el:5.2f} {cpu:5.2f}", flush=True)
     for det in sorted({q[0] for q in rows}):
         r = [q for q in rows if q[0] == det]
         dv = np.abs([q[2] for q in r])
@@ -95,7 +96,8 @@ def main():
               f"{np.nanmedian(dv):.2f} % max {np.nanmax(dv):.2f} %; |dT| median {np.nanmedian(dT):.1f} ms "
               f"max {np.nanmax(dT):.1f} ms; spacing>=2.5 max {np.nanmax([q[4] for q in r] + [np.nan]):.2f} m; "
               f"<2.5 max {np.nanmax([q[5] for q in r] + [np.nan]):.2f} m; time per event median "
-              f"{np.median([q[6] for q in r]):.2f} s max {np.max([q[6] for q in r]):.2f} s")
+              f"{np.median([q[6] for q in r]):.3f} s max {np.max([q[6] for q in r]):.3f} s (CPU median "
+              f"{np.median([q[7] for q in r]):.3f} s max {np.max([q[7] for q in r]):.3f} s)")
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
 
 
