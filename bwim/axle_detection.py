@@ -79,6 +79,8 @@ class AxleDetectionSettings:
     search_step, grid_step : travel [m] per mean of the speed search's and of the final
         deconvolution (the impulses' grid).
     speed_tolerance : the speed search stops within this fraction of the speed.
+    max_length : a longer group of axles [m] is split at its largest gap (several vehicles
+        seen at a common speed).
     """
 
     min_speed: float = 5.0
@@ -90,13 +92,14 @@ class AxleDetectionSettings:
     max_spacing: float = 12.0
     max_rows: int = 400
     scan_rows: int = 48
-    search_step: float = 0.5
+    search_step: float = 1.0
     grid_step: float = 0.25
     speed_tolerance: float = 0.002
+    max_length: float = 25.0
 
     def __post_init__(self):
         for name in ("min_speed", "max_speed", "threshold", "min_spacing", "max_spacing",
-                     "search_step", "grid_step", "speed_tolerance"):
+                     "search_step", "grid_step", "speed_tolerance", "max_length"):
             check_positive(f"axle_detection.{name}", getattr(self, name))
         if not self.max_speed > self.min_speed:
             raise ValueError(f"axle_detection.max_speed = {self.max_speed!r} must exceed "
@@ -203,24 +206,37 @@ class _Deconvolution:
         self.x, self.span = x, span
         self.evaluations = 0
 
-    def solve(self, v: float):
-        """(impulse times [s], impulses [N], residual norm) at speed ``v``."""
+    def solve(self, v, bounds=()):
+        """(impulse times [s], impulses [N], residual norm) at speed ``v``; or, with ``v`` one
+        speed per vehicle, the impulse times split into windows at ``bounds`` [s] (increasing,
+        one fewer than the speeds), each window's impulses crossing at its speed."""
         self.evaluations += 1
-        n, per_step = self.t.size, v * self.dt
-        crossing = self.span / per_step                                 # L / v in steps
-        lo = -int(math.floor(0.2 * crossing))
-        hi = max(lo + 1, int(math.ceil(n - 1 - 0.8 * crossing)))
-        cols = np.arange(lo, hi + 1)
-        lags = np.arange(-(hi + 1), n - lo + 1)                         # row - column
-        il = closed_form_values(lags * per_step, self.span, self.x)     # (lags, k)
-        index = np.arange(n)[:, None] - cols[None, :] - lags[0]
-        A = (il[index] * self.w[None, None, :]).transpose(2, 0, 1).reshape(-1, cols.size)
-        p, r = nnls(A, self.b, maxiter=20 * cols.size)
-        return self.t[0] + cols * self.dt, p, float(r)
+        speeds = np.atleast_1d(np.asarray(v, dtype=float))
+        n, last = self.t.size, speeds.size - 1
+        blocks, cols_all = [], []
+        for g, vg in enumerate(speeds):
+            per_step = vg * self.dt
+            crossing = self.span / per_step                             # L / v in steps
+            lo = -int(math.floor(0.2 * crossing))
+            hi = max(lo + 1, int(math.ceil(n - 1 - 0.8 * crossing)))
+            if g > 0:
+                lo = max(lo, int(math.ceil((bounds[g - 1] - self.t[0]) / self.dt)))
+            if g < last:
+                hi = min(hi, int(math.ceil((bounds[g] - self.t[0]) / self.dt)) - 1)
+            if hi < lo:
+                continue
+            cols = np.arange(lo, hi + 1)
+            lags = np.arange(-(hi + 1), n - lo + 1)                     # row - column
+            il = closed_form_values(lags * per_step, self.span, self.x)  # (lags, k)
+            index = np.arange(n)[:, None] - cols[None, :] - lags[0]
+            blocks.append((il[index] * self.w[None, None, :]).transpose(2, 0, 1).reshape(-1, cols.size))
+            cols_all.append(cols)
+        A = np.hstack(blocks)
+        p, r = nnls(A, self.b, maxiter=20 * A.shape[1])
+        return self.t[0] + np.concatenate(cols_all) * self.dt, p, float(r)
 
-    def residual(self, v: float) -> float:
-        return self.solve(v)[2]
-
+    def residual(self, v, bounds=()) -> float:
+        return self.solve(v, bounds)[2]
 
 
 def _centroid_speed(t, z, x, span):
@@ -240,35 +256,45 @@ def _centroid_speed(t, z, x, span):
     return 1.0 / (3.0 * slope) if slope > 0 else math.nan
 
 
-def _best_speed(t, z, x, span, sigma, settings):
-    """The speed of least residual.  A scan of ``speeds`` geometric points (and the centroid
-    speed) on a coarse grid of about ``scan_rows`` means per gauge; then, on a grid of
-    ``search_step`` metres at that speed, 9 even speeds between the best point's neighbours and
-    5 within 2 ``max(speed_tolerance, 1 %)`` of the parabola's vertex, each fitted by a
-    parabola (:func:`_parabola_scan`).  Returns (speed [m/s], NNLS solves)."""
+def _best_speed(t, z, x, span, sigma, settings, speeds=None, bounds=(), group=0):
+    """The speed of least residual.  A scan of ``speeds`` geometric points (and, for one
+    vehicle, the centroid speed) on a coarse grid of about ``scan_rows`` means per gauge (means
+    of at most 60 ms); then, on a grid of ``search_step`` metres at the best point's speed, 7
+    even speeds between its neighbours and 5 within 2 % and 0.5 % of the last parabola's vertex,
+    each fitted by a parabola (:func:`_parabola_scan`).  With ``speeds`` (one per vehicle) and
+    ``bounds`` (:meth:`_Deconvolution.solve`), the speed of vehicle ``group``, the others held.
+    Returns (speed [m/s], NNLS solves)."""
     dt0 = float(t[1] - t[0])
-    coarse = _Deconvolution(t, z, x, span, sigma, max(1, t.size // settings.scan_rows))
-    speeds = list(np.geomspace(settings.min_speed, settings.max_speed, int(settings.speeds)))
-    vc = _centroid_speed(t, z, x, span)
+    held = list(speeds) if speeds is not None else [math.nan]
+
+    def objective(dec):
+        return lambda u: dec.residual(held[:group] + [u] + held[group + 1:], bounds)
+
+    coarse = _Deconvolution(t, z, x, span, sigma,
+                            max(1, min(t.size // settings.scan_rows, int(round(0.06 / dt0)))))
+    grid = list(np.geomspace(settings.min_speed, settings.max_speed, int(settings.speeds)))
+    vc = _centroid_speed(t, z, x, span) if speeds is None else math.nan
     if settings.min_speed < vc < settings.max_speed:
-        speeds = sorted(speeds + [vc])
-    res = [coarse.residual(float(v)) for v in speeds]
+        grid = sorted(grid + [vc])
+    f = objective(coarse)
+    res = [f(float(v)) for v in grid]
     i = int(np.argmin(res))
-    a, b = float(speeds[max(i - 1, 0)]), float(speeds[min(i + 1, len(speeds) - 1)])
-    fine = _Deconvolution(t, z, x, span, sigma, _step(t.size, dt0, float(speeds[i]),
+    a, b = float(grid[max(i - 1, 0)]), float(grid[min(i + 1, len(grid) - 1)])
+    fine = _Deconvolution(t, z, x, span, sigma, _step(t.size, dt0, float(grid[i]),
                                                       settings.search_step, settings.max_rows))
-    v = _parabola_scan(fine, a, b, 7)
+    f = objective(fine)
+    v = _parabola_scan(f, a, b, 7)
     for h in (0.01, 0.0025):
-        v = _parabola_scan(fine, v * (1 - 2 * h), v * (1 + 2 * h), 5)
+        v = _parabola_scan(f, v * (1 - 2 * h), v * (1 + 2 * h), 5)
     return v, coarse.evaluations + fine.evaluations
 
 
-def _parabola_scan(dec, a, b, n):
-    """The vertex of the parabola through the least residual of ``n`` even speeds in [a, b]
+def _parabola_scan(f, a, b, n):
+    """The vertex of the parabola through the least ``f`` of ``n`` even speeds in [a, b]
     and its two neighbours each side (least squares): the residual near its minimum is flat
     and jittered by the grid, so a fit over several points is steadier than a line search."""
     speeds = np.linspace(a, b, n)
-    res = np.array([dec.residual(float(v)) for v in speeds])
+    res = np.array([f(float(v)) for v in speeds])
     i = int(np.argmin(res))
     sl = slice(max(0, i - 2), min(n, i + 3))
     c = np.polyfit(speeds[sl] - speeds[i], res[sl], 2)
@@ -353,14 +379,38 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
     if snr < settings.threshold * 3:
         return empty
     speed, _ = _best_speed(t, z, x, span, sig, settings)
-    dec = _Deconvolution(t, z, x, span, sig, _step(t.size, float(t[1] - t[0]), speed,
-                                                    settings.grid_step, settings.max_rows))
+    dt0 = float(t[1] - t[0])
+    dec = _Deconvolution(t, z, x, span, sig, _step(t.size, dt0, speed, settings.grid_step,
+                                                    settings.max_rows))
     grid, p, r = dec.solve(speed)
     times, loads = _axles(grid, p, speed, settings)
     if times.size == 0:
         return empty
-    groups = np.split(np.arange(times.size),
-                      np.flatnonzero(np.diff(times) * speed > settings.max_spacing) + 1)
+    speeds, bounds = [speed], ()
+    groups = _vehicles(times, speeds, bounds, settings)
+    for _ in range(3):
+        # several vehicles: each its own speed, its impulses in its window of passage times
+        # (split halfway between vehicles), by coordinate descent from the speeds so far
+        multi = [g for g in groups if g.size >= 2]
+        if len(multi) <= len(speeds):
+            break
+        old_bounds = bounds
+        bounds = tuple(0.5 * (times[g[-1]] + times[h[0]]) for g, h in zip(multi[:-1], multi[1:]))
+        speeds = [speeds[int(np.searchsorted(old_bounds, times[g[0]], side="right"))] for g in multi]
+        for k in range(len(multi)):
+            speeds[k], _ = _best_speed(t, z, x, span, sig, settings, speeds, bounds, k)
+        dec = _Deconvolution(t, z, x, span, sig, _step(t.size, dt0, min(speeds),
+                                                        settings.grid_step, settings.max_rows))
+        grid, p, r = dec.solve(speeds, bounds)
+        times, loads = [], []
+        edges = (-math.inf,) + bounds + (math.inf,)
+        for k, v in enumerate(speeds):
+            inside = (grid >= edges[k]) & (grid < edges[k + 1])
+            tk, lk = _axles(grid[inside], p[inside], v, settings)
+            times.append(tk)
+            loads.append(lk)
+        times, loads = np.concatenate(times), np.concatenate(loads)
+        groups = _vehicles(times, speeds, bounds, settings)
     vehicles, dropped = [], 0
     noise_rms = float(math.sqrt(dec.b.size))                        # residual of pure noise, w = 1/sigma
     for g in groups:
@@ -368,16 +418,36 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
             dropped += int(g.size)
             continue
         Ti = times[g]
-        pt = Ti[:, None] + x[None, :] / speed
+        v = speeds[int(np.searchsorted(bounds, Ti[0], side="right"))]
+        pt = Ti[:, None] + x[None, :] / v
         vehicles.append(DetectedVehicle(
-            entry_time_s=float(Ti[0]), speed_m_s=float(speed), axles=int(g.size),
-            spacings_m=tuple(float(d) for d in np.diff(Ti) * speed),
+            entry_time_s=float(Ti[0]), speed_m_s=float(v), axles=int(g.size),
+            spacings_m=tuple(float(d) for d in np.diff(Ti) * v),
             axle_times_s=tuple(float(q) for q in Ti),
             passage_times_s=tuple(tuple(float(q) for q in row) for row in pt),
             fit_residual=float(r / noise_rms),
             axle_loads_N=tuple(float(q) for q in loads[g])))
     return AxleDetection(tuple(vehicles), empty.sensor_positions, empty.detectors,
                          empty.noise_sigma, dropped_peaks=dropped)
+
+
+def _vehicles(times, speeds, bounds, settings):
+    """Index groups of the axles (time order) of one vehicle each: a new vehicle at a window's
+    bound or where the gap exceeds ``max_spacing`` at the window's speed."""
+    window = np.searchsorted(bounds, times, side="right")
+    v = np.asarray(speeds, dtype=float)[window]
+    gaps = np.diff(times) * v[:-1]
+    cut = (gaps > settings.max_spacing) | (np.diff(window) != 0)
+    groups = np.split(np.arange(times.size), np.flatnonzero(cut) + 1)
+    out = []
+    while groups:                   # longer than any vehicle: split at the largest gap
+        g = groups.pop(0)
+        if g.size > 2 and float(np.sum(gaps[g[:-1]])) > settings.max_length:
+            k = int(np.argmax(gaps[g[:-1]])) + 1
+            groups[:0] = [g[:k], g[k:]]
+        else:
+            out.append(g)
+    return out
 
 
 def _moving_mean(z, m):
