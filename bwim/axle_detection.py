@@ -22,30 +22,41 @@ Method (per event, a :class:`~bwim.record.Record` with the baseline removed, e.g
 :func:`bwim.events.event_records`):
 
 1. **Deconvolution at a speed.**  For a trial speed ``v`` the event is modelled as a train of
-   non-negative impulses ``p(T_m)`` on the (decimated) sample grid of the times at which an axle
-   passes x = 0: ``M_j(t_n) ~ sum_m p_m IL_j(v (t_n - T_m))`` at every gauge at once, each row
-   weighted by ``1/sigma_j`` (the gauge's white noise, :func:`bwim.trust.noise_sigma`;
-   Eq. 3.55's B), solved by non-negative least squares (Lawson & Hanson 1974).  The kinks make
-   the train sparse: one tight cluster per axle.
-2. **Speed**: the ``v`` of least residual, a geometric grid of ``speeds`` points between
-   ``min_speed`` and ``max_speed`` and a golden section in the best bracket.
-3. **Axles**: the peaks of the train smoothed over ``min_spacing / 2``, at least
-   ``min_spacing`` apart and above ``relative_threshold`` of the largest; each axle's time
-   ``T_i`` is the centre of the impulse mass within ``min_spacing / 2`` of its peak, the mass its
+   non-negative impulses ``p(T_m)`` at the times ``T_m`` at which an axle passes x = 0:
+   ``M_j(t_n) ~ sum_m p_m IL_j(v (t_n - T_m))`` at every gauge at once, solved by non-negative
+   least squares (Lawson & Hanson 1974).  The rows are means of a few samples (a fixed travel
+   per mean at the trial speed), the impulses on the means' grid (a Toeplitz matrix per gauge),
+   each row weighted by ``sqrt(step) / sigma_j`` (the gauge's white noise,
+   :func:`bwim.trust.noise_sigma`, of a mean; Eq. 3.55's B).  The kinks make the train
+   sparse: one tight cluster per axle.
+2. **Speed**: the ``v`` of least residual.  A first speed from the gauges' centroids in time
+   (:func:`_centroid_speed`: ``(L + x_j) / (3 v)`` apart) joins a coarse geometric scan of
+   ``speeds`` points between ``min_speed`` and ``max_speed`` (means of at most 60 ms); then, on
+   a grid of ``search_step`` metres, parabolas through 7 speeds between the best point's
+   neighbours and through 5 within 2 % and 0.5 % (the residual near its minimum is flat and
+   jittered by the grid: a fit over several points is steadier than a line search).
+3. **Axles**: the train on a grid of ``grid_step`` metres; its impulses merged closest first
+   while their centres of mass are less than ``min_spacing`` apart; clusters below
+   ``relative_threshold`` of the heaviest of their group (axles less than ``max_spacing``
+   apart) dropped (the bridge's vibration and the dynamic axle loads leave light clusters).  Each axle's time ``T_i`` is its cluster's centre, the mass its
    static-equivalent load.  **Vehicles**: axles more than ``max_spacing`` apart start a new
-   vehicle; a group of one axle is no vehicle.  The passage times over the gauges are
-   ``T_i + x_j / v`` and the spacings ``v (T_{i+1} - T_i)``.
+   vehicle, a group longer than ``max_length`` is split at its largest gap; a group of one axle
+   is no vehicle.  With several vehicles each gets its own speed: the impulse times are split
+   into windows halfway between vehicles, each window crossing at its vehicle's speed, found by
+   coordinate descent (step 2 per vehicle, the others held, then the last two parabolas again
+   for all but the last), the axles regrouped (up to 3 times).  The passage times over the gauges are ``T_i + x_j / v`` and the spacings
+   ``v (T_{i+1} - T_i)``.
 4. **Quality**: the weighted residual in noise units; an event whose smoothed moment stays below
    ``3 threshold`` sigma at every gauge has no vehicle.
 
-Limits.  One constant speed per event (vehicles of one event at different speeds: the speed is a
-compromise, the slower's spacings are scaled by the ratio).  The static closed-form lines of a
-simply supported span (supports with rotational stiffness or a calibrated line are not used
-here).  Axles closer than ``min_spacing`` are one axle; with the quarter-point gauges alone the
-tandems and tridems (1.2-1.4 m) are resolved only at low speed, and a merged or spurious
-cluster changes the count (the bridge's vibration and the dynamic axle loads leave small
-impulses; ``relative_threshold`` keeps most out); axle detectors resolve them.  Vehicles
-closer than ``max_spacing`` are one vehicle.  Measured errors: ``scripts/axle_detection_errors.py``.
+Limits.  One constant speed per vehicle.  The static closed-form lines of a simply supported
+span (supports with rotational stiffness or a calibrated line are not used here).  Axles closer
+than ``min_spacing`` are one axle; with the quarter-point gauges alone the tandems and tridems
+(1.2-1.4 m) are resolved only at low speed; axle detectors resolve them.  Strong dynamics (the
+3S2's body modes on an ISO-A road) spread an axle's impulses over metres: a light front axle
+lost or split, a tridem merged or split, the count off by one or more.  Vehicles closer than
+``max_spacing`` are one vehicle.  Measured errors: ``scripts/axle_detection_errors.py`` (one
+vehicle per record) and ``scripts/axle_detection_record.py`` (a traffic record).
 Units: SI (s, m, m/s, N).
 """
 from __future__ import annotations
@@ -55,7 +66,6 @@ import math
 
 import numpy as np
 from scipy.optimize import nnls
-from scipy.signal import find_peaks
 
 from bwim.influence import closed_form_values
 from bwim.trust import noise_sigma
@@ -70,8 +80,8 @@ class AxleDetectionSettings:
     speeds : points of the geometric speed grid before the golden-section refinement.
     threshold : an event whose largest smoothed moment is below 3 threshold noise sigma at
         every gauge has no vehicle.
-    relative_threshold : an axle's (smoothed) impulse must reach this fraction of the event's
-        largest.
+    relative_threshold : an axle's load (its cluster of impulses) must reach this fraction of
+        the largest of its group (axles less than ``max_spacing`` apart).
     min_spacing : closest axles [m].
     max_spacing : larger gaps between axles separate vehicles [m].
     max_rows : means per gauge of a deconvolution (the event is averaged down to at most this).
@@ -81,6 +91,8 @@ class AxleDetectionSettings:
     speed_tolerance : the speed search stops within this fraction of the speed.
     max_length : a longer group of axles [m] is split at its largest gap (several vehicles
         seen at a common speed).
+    relative_gross : a group of axles lighter than this fraction of the event's heaviest is
+        no vehicle (the light clusters of vibration between vehicles).
     """
 
     min_speed: float = 5.0
@@ -96,6 +108,7 @@ class AxleDetectionSettings:
     grid_step: float = 0.25
     speed_tolerance: float = 0.002
     max_length: float = 25.0
+    relative_gross: float = 0.1
 
     def __post_init__(self):
         for name in ("min_speed", "max_speed", "threshold", "min_spacing", "max_spacing",
@@ -108,6 +121,9 @@ class AxleDetectionSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < low:
                 raise ValueError(f"axle_detection.{name} must be an integer >= {low}, got {shown(value)}")
+        if not 0.0 <= self.relative_gross < 1.0:
+            raise ValueError(f"axle_detection.relative_gross must be in [0, 1), got "
+                             f"{shown(self.relative_gross)}")
         if not 0.0 <= self.relative_threshold < 1.0:
             raise ValueError(f"axle_detection.relative_threshold must be in [0, 1), got "
                              f"{shown(self.relative_threshold)}")
@@ -231,6 +247,8 @@ class _Deconvolution:
             index = np.arange(n)[:, None] - cols[None, :] - lags[0]
             blocks.append((il[index] * self.w[None, None, :]).transpose(2, 0, 1).reshape(-1, cols.size))
             cols_all.append(cols)
+        if not blocks:
+            return np.zeros(0), np.zeros(0), float(np.linalg.norm(self.b))
         A = np.hstack(blocks)
         p, r = nnls(A, self.b, maxiter=20 * A.shape[1])
         return self.t[0] + np.concatenate(cols_all) * self.dt, p, float(r)
@@ -256,13 +274,14 @@ def _centroid_speed(t, z, x, span):
     return 1.0 / (3.0 * slope) if slope > 0 else math.nan
 
 
-def _best_speed(t, z, x, span, sigma, settings, speeds=None, bounds=(), group=0):
+def _best_speed(t, z, x, span, sigma, settings, speeds=None, bounds=(), group=0, scan=True):
     """The speed of least residual.  A scan of ``speeds`` geometric points (and, for one
     vehicle, the centroid speed) on a coarse grid of about ``scan_rows`` means per gauge (means
     of at most 60 ms); then, on a grid of ``search_step`` metres at the best point's speed, 7
     even speeds between its neighbours and 5 within 2 % and 0.5 % of the last parabola's vertex,
     each fitted by a parabola (:func:`_parabola_scan`).  With ``speeds`` (one per vehicle) and
-    ``bounds`` (:meth:`_Deconvolution.solve`), the speed of vehicle ``group``, the others held.
+    ``bounds`` (:meth:`_Deconvolution.solve`), the speed of vehicle ``group``, the others held;
+    ``scan=False``: only the two last parabolas, from its held speed.
     Returns (speed [m/s], NNLS solves)."""
     dt0 = float(t[1] - t[0])
     held = list(speeds) if speeds is not None else [math.nan]
@@ -270,6 +289,13 @@ def _best_speed(t, z, x, span, sigma, settings, speeds=None, bounds=(), group=0)
     def objective(dec):
         return lambda u: dec.residual(held[:group] + [u] + held[group + 1:], bounds)
 
+    if not scan:
+        fine = _Deconvolution(t, z, x, span, sigma, _step(t.size, dt0, held[group],
+                                                          settings.search_step, settings.max_rows))
+        v, f = held[group], objective(fine)
+        for h in (0.01, 0.0025):
+            v = _parabola_scan(f, v * (1 - 2 * h), v * (1 + 2 * h), 5)
+        return min(max(v, settings.min_speed), settings.max_speed), fine.evaluations
     coarse = _Deconvolution(t, z, x, span, sigma,
                             max(1, min(t.size // settings.scan_rows, int(round(0.06 / dt0)))))
     grid = list(np.geomspace(settings.min_speed, settings.max_speed, int(settings.speeds)))
@@ -286,7 +312,7 @@ def _best_speed(t, z, x, span, sigma, settings, speeds=None, bounds=(), group=0)
     v = _parabola_scan(f, a, b, 7)
     for h in (0.01, 0.0025):
         v = _parabola_scan(f, v * (1 - 2 * h), v * (1 + 2 * h), 5)
-    return v, coarse.evaluations + fine.evaluations
+    return min(max(v, settings.min_speed), settings.max_speed), coarse.evaluations + fine.evaluations
 
 
 def _parabola_scan(f, a, b, n):
@@ -311,7 +337,8 @@ def _step(n, dt0, v, metres, max_rows):
 def _axles(grid, p, speed, settings):
     """Axle times and loads from the impulse train: clusters of impulses merged closest first
     while their centres (of mass) are less than ``min_spacing`` apart, then those lighter than
-    ``relative_threshold`` of the heaviest dropped.  Returns (times [s], loads [N])."""
+    ``relative_threshold`` of the heaviest of their group (clusters less than ``max_spacing``
+    apart) dropped.  Returns (times [s], loads [N])."""
     keep = np.flatnonzero(p > 0)
     mass = p[keep].astype(float)
     centre = grid[keep].astype(float)
@@ -327,8 +354,20 @@ def _axles(grid, p, speed, settings):
         mass, centre = np.delete(mass, i + 1), np.delete(centre, i + 1)
     if mass.size == 0:
         return np.zeros(0), np.zeros(0)
-    big = mass >= settings.relative_threshold * float(np.max(mass))
+    # the threshold is per group of axles (a light vehicle beside a heavy one keeps its axles)
+    # above a floor of FLOOR of the event's heaviest
+    keep = mass >= FLOOR * float(np.max(mass))
+    mass, centre = mass[keep], centre[keep]
+    big = np.zeros(mass.size, dtype=bool)
+    for g in np.split(np.arange(mass.size),
+                      np.flatnonzero(np.diff(centre) * speed > settings.max_spacing) + 1):
+        big[g] = mass[g] >= settings.relative_threshold * float(np.max(mass[g]))
     return centre[big], mass[big]
+
+
+FLOOR = 0.05
+"""Clusters lighter than this fraction of an event's heaviest are no axle, whatever their
+group (:func:`_axles`)."""
 
 
 # --------------------------------------------------------------------------- the detection
@@ -387,7 +426,7 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
     if times.size == 0:
         return empty
     speeds, bounds = [speed], ()
-    groups = _vehicles(times, speeds, bounds, settings)
+    groups = _vehicles(times, speeds, bounds, settings, loads)
     for _ in range(3):
         # several vehicles: each its own speed, its impulses in its window of passage times
         # (split halfway between vehicles), by coordinate descent from the speeds so far
@@ -399,6 +438,8 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
         speeds = [speeds[int(np.searchsorted(old_bounds, times[g[0]], side="right"))] for g in multi]
         for k in range(len(multi)):
             speeds[k], _ = _best_speed(t, z, x, span, sig, settings, speeds, bounds, k)
+        for k in range(len(multi) - 1):          # the earlier ones again, the later ones found
+            speeds[k], _ = _best_speed(t, z, x, span, sig, settings, speeds, bounds, k, scan=False)
         dec = _Deconvolution(t, z, x, span, sig, _step(t.size, dt0, min(speeds),
                                                         settings.grid_step, settings.max_rows))
         grid, p, r = dec.solve(speeds, bounds)
@@ -410,7 +451,7 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
             times.append(tk)
             loads.append(lk)
         times, loads = np.concatenate(times), np.concatenate(loads)
-        groups = _vehicles(times, speeds, bounds, settings)
+        groups = _vehicles(times, speeds, bounds, settings, loads)
     vehicles, dropped = [], 0
     noise_rms = float(math.sqrt(dec.b.size))                        # residual of pure noise, w = 1/sigma
     for g in groups:
@@ -431,14 +472,19 @@ def detect_axles(record, span: float, axle_detectors=(), settings: AxleDetection
                          empty.noise_sigma, dropped_peaks=dropped)
 
 
-def _vehicles(times, speeds, bounds, settings):
+def _vehicles(times, speeds, bounds, settings, loads=None):
     """Index groups of the axles (time order) of one vehicle each: a new vehicle at a window's
-    bound or where the gap exceeds ``max_spacing`` at the window's speed."""
+    bound or where the gap exceeds ``max_spacing`` at the window's speed; a group lighter than
+    ``relative_gross`` of the heaviest (``loads`` given) is cut to its first axle (no vehicle)."""
     window = np.searchsorted(bounds, times, side="right")
     v = np.asarray(speeds, dtype=float)[window]
     gaps = np.diff(times) * v[:-1]
     cut = (gaps > settings.max_spacing) | (np.diff(window) != 0)
     groups = np.split(np.arange(times.size), np.flatnonzero(cut) + 1)
+    if loads is not None and groups:        # far lighter than the event's heaviest: no vehicle
+        gross = np.array([float(np.sum(loads[g])) for g in groups])
+        groups = [g[:1] if w < settings.relative_gross * gross.max() else g
+                  for g, w in zip(groups, gross)]
     out = []
     while groups:                   # longer than any vehicle: split at the largest gap
         g = groups.pop(0)

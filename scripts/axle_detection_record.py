@@ -60,6 +60,8 @@ def main():
         i = int(np.argmin(np.abs(entries - tv.entry_time)))
         if abs(entries[i] - tv.entry_time) > 0.5:
             missed += 1
+            if args.verbose:
+                print(f"  vehicle {tv.vehicle} (event {tv.event}) at {tv.entry_time:.2f} s missed")
             continue
         v = vehicles[i]
         dv.append(100 * (v.speed_m_s / tv.speed - 1))

@@ -186,3 +186,16 @@ def test_settings_of_the_search_are_validated():
     for kw in ({"grid_step": 0.0}, {"search_step": -1.0}, {"scan_rows": 4}):
         with pytest.raises(ValueError, match="axle_detection." + next(iter(kw))):
             AxleDetectionSettings(**kw)
+
+
+def test_two_vehicles_of_one_event_at_different_speeds_get_their_own():
+    # a two-axle truck at 12 m/s overtaken on the bridge by a three-axle rigid at 25 m/s: one
+    # event; a common speed (about 22 m/s) put 8 axles on the first
+    p = problem([veh("two_axle", 12.0), veh("three_axle_rigid", 25.0, gap=0.6)], duration=8.0)
+    truth = traffic_vehicles(p)
+    assert len(find_events(simulate_traffic(p))) == 1
+    found = detected(p)
+    assert [v.axles for v in found] == [t.axles for t in truth]
+    for v, t in zip(found, truth):
+        assert abs(v.speed_m_s / t.speed - 1) < 0.02
+        assert abs(v.entry_time_s - t.entry_time) < 0.02
