@@ -322,10 +322,9 @@ class CompiledCrossing:
         graph, n_chunk = self.graph, self.chunk_steps
         X = np.asarray(X, dtype=float)
         W = np.asarray(W, dtype=float)
-        consts = graph.constants(p)
-        first = [np.asarray(out, dtype=float).ravel()
-                 for out in graph.initial(consts, X[:, 0], W[:, 0], v)]
-        consts = np.ascontiguousarray(np.asarray(consts, dtype=float).ravel())
+        consts, *first = graph.start(p, X[:, 0], W[:, 0], v)
+        first = [out.ravel() for out in first]
+        consts = np.ascontiguousarray(consts.ravel())
         speed = np.ascontiguousarray(np.asarray(v, dtype=float).ravel())
         n_steps = X.shape[1] - 1
         n_chunks = max(1, -(-n_steps // n_chunk))

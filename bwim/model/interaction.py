@@ -169,14 +169,27 @@ def structure_key(vehicle) -> tuple:
             tuple((a.position, a.front_body, a.rear_body) for a in vehicle.articulations))
 
 
+VEHICLE_FREQUENCY_CACHE = StructureCache("vehicle_frequencies", maxsize=64)
+"""Natural frequencies of a vehicle by its structure and parameters (:func:`vehicle_frequencies`):
+every crossing checks its step against them, and a warm crossing of the same vehicle reads them
+back instead of solving the eigenproblem again."""
+
+
 def vehicle_frequencies(vehicle) -> np.ndarray:
     """Undamped natural frequencies [Hz] of the vehicle on rigid ground (tyres included)."""
-    m, _, k, kt, _, _ = vehicle.numeric_matrices()
-    k = k.copy()
-    for dof, kti in zip(vehicle.axle_dofs, kt):
-        k[dof, dof] += kti
-    lam = np.linalg.eigvals(np.linalg.solve(m, k)).real
-    return np.sqrt(np.sort(np.abs(lam))) / (2 * np.pi)
+    def build():
+        m, _, k, kt, _, _ = vehicle.numeric_matrices()
+        k = k.copy()
+        for dof, kti in zip(vehicle.axle_dofs, kt):
+            k[dof, dof] += kti
+        lam = np.linalg.eigvals(np.linalg.solve(m, k)).real
+        out = np.sqrt(np.sort(np.abs(lam))) / (2 * np.pi)
+        out.setflags(write=False)
+        return out
+
+    key = (type(vehicle).__name__, structure_key(vehicle),
+           np.asarray(vehicle.parameter_values, dtype=float).tobytes())
+    return VEHICLE_FREQUENCY_CACHE.get_or_build(key, build).copy()
 
 
 def time_grid(problem: Problem) -> CrossingGrid:
@@ -263,6 +276,10 @@ GRAPH_CACHE = StructureCache("crossing_graph", maxsize=16)
 """Built graphs by :class:`_Structure` (least recently used dropped first): a study that varies
 the structure (axle spacing, sensors) must not keep one graph per scenario, and a graph holds
 n_dof^2 constants per step."""
+
+START_CACHE = StructureCache("crossing_start", maxsize=64)
+"""Constants and initial state of a crossing by structure and the numbers they are computed from
+(:meth:`CrossingGraph.start`); a few hundred values an entry."""
 
 CROSSING_CACHE = StructureCache("crossing_function", maxsize=16)
 """Whole-crossing Functions by (structure, n_steps): one per record length, so a calibration
@@ -465,6 +482,24 @@ class CrossingGraph:
         return ca.Function("crossing", [p, X, W, v], list(outputs),
                            ["p", "X", "road", "v"], ["states", "P", "M"])
 
+    def start(self, p, x0, w0, v) -> tuple:
+        """``(consts, state0, P0, M0)`` as read-only NumPy columns: :attr:`constants` at ``p`` and
+        :attr:`initial` at the first axle positions ``x0``, road ``w0`` and speeds ``v``.  Cached
+        by those numbers (:data:`START_CACHE`): a warm crossing of the same vehicle and speed
+        makes no CasADi call outside its chunks."""
+        args = [np.ascontiguousarray(np.asarray(a, dtype=float).ravel()) for a in (p, x0, w0, v)]
+
+        def build():
+            consts = self.constants(args[0])
+            out = [np.asarray(consts, dtype=float)]
+            out += [np.asarray(o, dtype=float) for o in self.initial(consts, *args[1:])]
+            for o in out:
+                o.setflags(write=False)
+            return tuple(out)
+
+        key = (self.structure, *(a.tobytes() for a in args))
+        return START_CACHE.get_or_build(key, build)
+
     def compiled(self, wait: bool = True):
         """The chunk as compiled C (:mod:`bwim.model.compiled`), built on first use; with
         ``wait=False`` the compiler runs in the background (the runner's ``ready`` says when it
@@ -480,13 +515,12 @@ class CrossingGraph:
     def run(self, p, X, W, v, progress=None):
         """Evaluate the crossing numerically chunk by chunk (``progress(done, total)`` after
         each); returns NumPy ``(states, P, M)`` with n_steps+1 columns."""
-        consts = self.constants(p)
-        cmat = ca.repmat(consts, 1, CHUNK_STEPS)
+        consts, *first = self.start(p, X[:, 0], W[:, 0], v)
+        cmat = ca.repmat(ca.DM(consts), 1, CHUNK_STEPS)
 
         def chunk(s, Xc, Wc):
             return tuple(np.asarray(out) for out in self.chunk(s, Xc, Wc, cmat, v))
 
-        first = tuple(np.asarray(out) for out in self.initial(consts, X[:, 0], W[:, 0], v))
         return run_in_chunks(chunk, first, X, W, CHUNK_STEPS, progress=progress)
 
     @staticmethod
@@ -561,6 +595,19 @@ def _newmark_update(du, ud, ua, a):
             a1 * du - _combination((a4, ud), (a5, ua)))
 
 
+def _small_solve(S, r):
+    """``S^-1 r`` for the n_axles x n_axles Woodbury system (lists of scalar expressions): by
+    Cramer's rule up to two axles (a handful of scalar operations, where a symbolic QR costs a
+    Householder factorisation a step), else ``casadi.solve``."""
+    if len(r) == 1:
+        return ca.vertcat(r[0] / S[0][0])
+    if len(r) == 2:
+        det = S[0][0] * S[1][1] - S[0][1] * S[1][0]
+        return ca.vertcat((S[1][1] * r[0] - S[0][1] * r[1]) / det,
+                          (S[0][0] * r[1] - S[1][0] * r[0]) / det)
+    return ca.solve(ca.blockcat(S), ca.vertcat(*r))
+
+
 def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_s, qphi_u, n_b, n_a,
                 h, a, axles, dcorr):
     """One Newmark step of Eq. 3.50 at its structural cost: O(n_b n_axles + n_axles^3).
@@ -624,7 +671,7 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
             r.append(kz[i] * (hy_i - yv[dofs[i]]) + cvv[i] * dy_i)
             S.append([(1.0 if i == j else 0.0) + kz[i] * (hb[i][j] + vinv[dofs[i], dofs[j]])
                       + cvv[i] * db[i][j] for j in range(n_a)])
-        t = ca.solve(ca.blockcat(S), ca.vertcat(*r)) if n_a > 1 else ca.vertcat(r[0] / S[0][0])
+        t = _small_solve(S, r)
         wts = [fb[j] - t[j] for j in range(n_a)]
         q_new = yb0
         for j in range(n_a):
@@ -645,8 +692,10 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
         forces = ca.vertcat(*force_list)
         extra = (y_new, yd_new, ya_new)
     qa_new, qd_new = _newmark_update(q_new - q, qd, qa, a)
-    # q_new^T (Q V)^T: contiguous rows, one dot per sensor
-    moments = ei_c * inv_s * ca.mtimes(q_new.T, qphi_u.T).T
+    # (Q V) q_new as one dot a sensor: the sums of the dense product in the same order, with the
+    # running sum in a register rather than in the product's output
+    qphi = np.asarray(qphi_u)
+    moments = ei_c * inv_s * ca.vertcat(*[ca.dot(q_new, ca.DM(row)) for row in qphi])
     for i in range(n_a):
         moments = moments + dcorr[i].T * forces[i]
     if extra:

@@ -105,7 +105,12 @@ def measure(problem: Problem, crossing: dict) -> Record:
     # copies in NumPy's row order whatever the backend's layout: the noise's std (a reduction)
     # and every later use then see the same array, so the record does not depend on the backend
     idx = np.arange(0, grid.n_steps + 1, grid.substeps)
-    moments = crossing["moments"][idx]
+
+    def sampled(a):
+        # every step a sample: a C-order array is already in that order (no copy needed)
+        return np.ascontiguousarray(a) if grid.substeps == 1 else a[idx]
+
+    moments = sampled(crossing["moments"])
     meas = problem.measurement
     with np.errstate(over="ignore"):                # an overflow is refused just below
         measured = add_noise(moments, meas.noise_level, meas.noise_seed)
@@ -115,16 +120,16 @@ def measure(problem: Problem, crossing: dict) -> Record:
                          f"overflow (Ep std(Z) N(0,1) beyond 1.8e308 N m): Ep is a fraction of the "
                          f"moments' standard deviation, e.g. 0.02 for 2 %")
     return Record(
-        t=crossing["t"][idx],
+        t=sampled(crossing["t"]),
         measured_moments=measured,
         sensor_positions=np.asarray(problem.sensor_positions),
         moments=moments,
-        axle_positions=crossing["axle_positions"][idx],
-        axle_forces=crossing["axle_forces"][idx],
+        axle_positions=sampled(crossing["axle_positions"]),
+        axle_forces=sampled(crossing["axle_forces"]),
         static_axle_loads=problem.static_axle_loads,
-        bridge_displacements=crossing["R"][idx],
-        bridge_velocities=crossing["Rdot"][idx],
-        vehicle_dofs=crossing["Y"][idx],
+        bridge_displacements=sampled(crossing["R"]),
+        bridge_velocities=sampled(crossing["Rdot"]),
+        vehicle_dofs=sampled(crossing["Y"]),
         info={"time_step": grid.time_step, "substeps": grid.substeps,
               "build_time": crossing["build_time"], "run_time": crossing["run_time"],
               "backend": crossing.get("backend", "casadi"),

@@ -591,10 +591,43 @@ class DirectWindow(CondensedWindow):
             self._r_rows = np.tile(np.arange(W) * a, a) + np.repeat(np.arange(a), W)
             self._r_cols = np.repeat(np.arange(a), W)
 
-    def _observability(self, F, Q):
-        """O = [Q; Q F; ...; Q F^(W-1)] (W k, n), recomputed only when F or Q change."""
-        key = (F.tobytes(), Q.tobytes())
+    ROW_BLOCKS = 5
+    """Row blocks of the window in :meth:`numeric_data`'s products (fewer flops on the zeros of
+    ``Phi`` with more blocks, one BLAS call more each)."""
+
+    @property
+    def _row_blocks(self):
+        """``(first row, end row, columns reached)`` of each row block of ``J``."""
+        if getattr(self, "_blocks", None) is None:
+            k, a, W, ac = self.k, self.a, self.W, self.ac
+            edges = np.unique(np.linspace(0, W, min(self.ROW_BLOCKS, W) + 1).round().astype(int))
+            self._blocks = [(lo * k, hi * k, ac + a * hi) for lo, hi in zip(edges[:-1], edges[1:])]
+        return self._blocks
+
+    def _phi(self, M, D):
+        """Phi (W k, W a) from ``M = O G`` and D (:meth:`CondensedWindow._qp_data`): column
+        ``l a + i`` is ``D_l[:, i]`` at rows ``l k .. l k + k - 1`` and column ``l a + i`` of M
+        shifted down by ``(l + 1) k`` rows below it, zero above.  Placed in a column-major buffer
+        ``Z = [0; D; M]`` (rows ``W k - k`` and ``W k``), Phi is the strided view whose column
+        ``l a + i`` starts ``(l + 1) k`` rows higher in column ``l a + i`` of Z."""
+        k, a, W = self.k, self.a, self.W
+        wk = W * k
+        Z = np.zeros((2 * wk, W * a), order="F")
+        Z[wk - k:wk] = D
+        Z[wk:] = M
+        step = Z.strides[0]
+        view = np.lib.stride_tricks.as_strided(
+            Z[wk - k:], shape=(wk, W, a),
+            strides=(step, Z.strides[1] * a - k * step, Z.strides[1]), writeable=False)
+        return view.reshape(wk, W * a)
+
+    def _observability(self, f_values, Q):
+        """O = [Q; Q F; ...; Q F^(W-1)] (W k, n) from F's nonzeros and Q, recomputed only when
+        they change."""
+        key = (f_values.tobytes(), Q.tobytes())
         if key != self._o_key:
+            F = np.zeros((self.n, self.n))
+            F[self._f_rc] = f_values.ravel()
             rows = [Q]
             for _ in range(self.W - 1):
                 rows.append(rows[-1] @ F)
@@ -614,25 +647,31 @@ class DirectWindow(CondensedWindow):
             lo, hi, shape = lay.blocks[name]
             return p[lo:hi].reshape(shape, order="F")
 
-        F = np.zeros((n, n))
-        F[self._f_rc] = block("F").ravel()
         Q, G, D, L = block("Q"), block("G"), block("D"), block("L")
-        O = self._observability(F, Q)
-        M = O @ G                                                     # (W k, W a): Q F^m G_l
-        rr, cc, src = self._phi_index
-        Phi = np.zeros((W * k, W * a))
-        Phi[rr, cc] = np.concatenate([M.ravel(order="F"), D.ravel(order="F")])[src]
-        J = np.hstack([O @ block("Psi"), Phi]) if ac else Phi
+        O = self._observability(block("F"), Q)
+        J = np.empty((W * k, nv))
+        if ac:
+            J[:, :ac] = O @ block("Psi")
+        J[:, ac:] = self._phi(O @ G, D)                               # Q F^m G_l shifted, D_l
         r0 = block("z").ravel(order="F") - O @ block("xhat").ravel()
         # K = I + (O L)^T (O L) = I + L^T Gram L with the constant Gram = O^T O; with K = C C^T
         # and Y = C^-1 B: B^T K^-1 B = Y^T Y (a symmetric product) and KB = C^-T Y
         K = L.T @ (self._gram @ L)
         K[np.diag_indices(n)] += 1.0
         C = scipy.linalg.cholesky(K, lower=True, check_finite=False)
-        B = L.T @ (O.T @ np.hstack([J, r0[:, None]]))
+        # J^T J and O^T J by row blocks of the window: the rows of samples before l do not
+        # reach the load of sample l (Phi is block lower triangular), so each block's product
+        # takes only the columns it reaches
+        H = np.zeros((nv, nv))
+        OtJ = np.zeros((n, nv))
+        for lo, hi, cols in self._row_blocks:
+            Jr = J[lo:hi, :cols]
+            H[:cols, :cols] += Jr.T @ Jr
+            OtJ[:, :cols] += O[lo:hi].T @ Jr
+        B = L.T @ np.hstack([OtJ, (O.T @ r0)[:, None]])
         Y = scipy.linalg.solve_triangular(C, B, lower=True, check_finite=False)
         Yv = Y[:, :nv]
-        H = J.T @ J - Yv.T @ Yv
+        H -= Yv.T @ Yv
         grad = -(J.T @ r0 - Yv.T @ Y[:, nv])
         rho = float(block("rho")[0, 0])
         idx = np.arange(ac, nv)
