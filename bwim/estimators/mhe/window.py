@@ -604,22 +604,23 @@ class DirectWindow(CondensedWindow):
             self._blocks = [(lo * k, hi * k, ac + a * hi) for lo, hi in zip(edges[:-1], edges[1:])]
         return self._blocks
 
-    def _phi(self, M, D):
+    def _phi(self, M, D, out):
         """Phi (W k, W a) from ``M = O G`` and D (:meth:`CondensedWindow._qp_data`): column
         ``l a + i`` is ``D_l[:, i]`` at rows ``l k .. l k + k - 1`` and column ``l a + i`` of M
         shifted down by ``(l + 1) k`` rows below it, zero above.  Placed in a column-major buffer
         ``Z = [0; D; M]`` (rows ``W k - k`` and ``W k``), Phi is the strided view whose column
-        ``l a + i`` starts ``(l + 1) k`` rows higher in column ``l a + i`` of Z."""
+        ``l a + i`` starts ``(l + 1) k`` rows higher in column ``l a + i`` of Z.  Written into
+        ``out`` (W k, W a), column-major, column by column."""
         k, a, W = self.k, self.a, self.W
         wk = W * k
         Z = np.zeros((2 * wk, W * a), order="F")
         Z[wk - k:wk] = D
         Z[wk:] = M
-        step = Z.strides[0]
-        view = np.lib.stride_tricks.as_strided(
-            Z[wk - k:], shape=(wk, W, a),
-            strides=(step, Z.strides[1] * a - k * step, Z.strides[1]), writeable=False)
-        return view.reshape(wk, W * a)
+        step, col = Z.strides
+        view = np.lib.stride_tricks.as_strided(Z[wk - k:], shape=(wk, a, W),
+                                               strides=(step, col, col * a - k * step), writeable=False)
+        out.reshape((wk, a, W), order="F")[...] = view
+        return out
 
     def _observability(self, f_values, Q):
         """O = [Q; Q F; ...; Q F^(W-1)] (W k, n) from F's nonzeros and Q, recomputed only when
@@ -649,10 +650,10 @@ class DirectWindow(CondensedWindow):
 
         Q, G, D, L = block("Q"), block("G"), block("D"), block("L")
         O = self._observability(block("F"), Q)
-        J = np.empty((W * k, nv))
+        J = np.empty((W * k, nv), order="F")
         if ac:
             J[:, :ac] = O @ block("Psi")
-        J[:, ac:] = self._phi(O @ G, D)                               # Q F^m G_l shifted, D_l
+        self._phi(O @ G, D, out=J[:, ac:])                            # Q F^m G_l shifted, D_l
         r0 = block("z").ravel(order="F") - O @ block("xhat").ravel()
         # K = I + (O L)^T (O L) = I + L^T Gram L with the constant Gram = O^T O; with K = C C^T
         # and Y = C^-1 B: B^T K^-1 B = Y^T Y (a symmetric product) and KB = C^-T Y
