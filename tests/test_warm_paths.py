@@ -1,0 +1,119 @@
+"""The warm forward path and the MHE's direct window reuse what does not change, with the same numbers.
+
+Each cached or restructured piece is checked against an independent computation: the vehicle's
+frequencies against SciPy's generalised eigenproblem, the crossing's cached start against the
+CasADi functions called directly, the Woodbury system's small solve against ``numpy.linalg.solve``,
+the window's Phi against the scatter of :class:`CondensedWindow`'s triplets, and the window's
+row-block products against the dense ones.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+
+import bwim
+import bwim.cache
+from bwim.estimators import mhe as M
+from bwim.model import interaction
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from test_mhe import _packed_window  # noqa: E402
+
+
+def reference():
+    return bwim.load_problem(ROOT / "problems" / "reference.toml")
+
+
+def test_vehicle_frequencies_are_cached_by_parameters_and_equal_the_generalised_eigenproblem():
+    vehicle = reference().passages[0].vehicle
+    m, _, k, kt, _, _ = vehicle.numeric_matrices()
+    k = k.copy()
+    for dof, kti in zip(vehicle.axle_dofs, kt):
+        k[dof, dof] += kti
+    truth = np.sqrt(np.sort(np.abs(scipy.linalg.eigvalsh(k, m)))) / (2 * np.pi)
+    cache = bwim.cache.get("vehicle_frequencies")
+    first = interaction.vehicle_frequencies(vehicle)
+    before = cache.info()
+    again = interaction.vehicle_frequencies(vehicle)
+    assert cache.info().hits == before.hits + 1 and cache.info().misses == before.misses
+    np.testing.assert_allclose(first, truth, rtol=1e-12)
+    again[0] = -1.0                                    # a copy: the cached value cannot change
+    assert np.array_equal(interaction.vehicle_frequencies(vehicle), first)
+    stiffer = dataclasses.replace(vehicle, tyre_stiffness=tuple(2 * v for v in vehicle.tyre_stiffness))
+    interaction.vehicle_frequencies(stiffer)
+    assert cache.info().misses == before.misses + 1
+    assert not np.allclose(interaction.vehicle_frequencies(stiffer), first)
+
+
+def test_the_cached_start_of_a_crossing_equals_the_casadi_functions_and_depends_on_the_positions():
+    problem = reference()
+    grid = interaction.crossing_grid(problem, interaction.beam_for(problem.bridge))
+    graph = interaction.crossing_graph(problem, grid)
+    inputs = interaction.crossing_inputs(problem, grid)
+    args = (inputs.p, inputs.X[:, 0], inputs.road[:, 0], inputs.speed)
+    consts, *first = graph.start(*args)
+    direct = graph.constants(inputs.p)
+    assert np.array_equal(consts, np.asarray(direct))
+    for got, want in zip(first, graph.initial(direct, *args[1:])):
+        assert np.array_equal(got, np.asarray(want))
+    assert not consts.flags.writeable
+    cache = bwim.cache.get("crossing_start")
+    hits = cache.info().hits
+    assert graph.start(*args)[0] is consts and cache.info().hits == hits + 1
+    misses = cache.info().misses
+    on_span = graph.start(inputs.p, inputs.X[:, 0] + 10.0, inputs.road[:, 0], inputs.speed)
+    assert cache.info().misses == misses + 1
+    assert not np.array_equal(on_span[1], first[0])            # the bridge takes the loads on the span
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_the_woodbury_small_solve_equals_a_dense_solve(n):
+    rng = np.random.default_rng(n)
+    S_num = np.eye(n) + 0.3 * rng.standard_normal((n, n))
+    r_num = rng.standard_normal(n)
+    S = [[ca.MX.sym(f"s{i}{j}") for j in range(n)] for i in range(n)]
+    r = [ca.MX.sym(f"r{i}") for i in range(n)]
+    f = ca.Function("f", [ca.vertcat(*sum(S, [])), ca.vertcat(*r)], [interaction._small_solve(S, r)])
+    got = np.asarray(f(S_num.ravel(), r_num)).ravel()
+    np.testing.assert_allclose(got, np.linalg.solve(S_num, r_num), rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("static", [True, False], ids=["usc", "tikhonov"])
+def test_the_direct_windows_phi_equals_the_scatter_of_the_condensed_triplets(static):
+    qp, p = _packed_window(static)
+    lay = qp.layout
+
+    def block(name):
+        lo, hi, shape = lay.blocks[name]
+        return p[lo:hi].reshape(shape, order="F")
+
+    O = qp._observability(block("F"), block("Q"))
+    M_ = O @ block("G")
+    D = block("D")
+    rr, cc, src = qp._phi_index
+    scatter = np.zeros((qp.W * qp.k, qp.W * qp.a))
+    scatter[rr, cc] = np.concatenate([M_.ravel(order="F"), D.ravel(order="F")])[src]
+    out = np.full(scatter.shape, np.nan, order="F")
+    assert np.array_equal(qp._phi(M_, D, out=out), scatter)
+
+
+@pytest.mark.parametrize("static", [True, False], ids=["usc", "tikhonov"])
+def test_the_direct_windows_row_blocks_give_the_dense_products(static, monkeypatch):
+    qp, p = _packed_window(static)
+    H, g, _ = qp.numeric_data(p)
+    monkeypatch.setattr(qp, "ROW_BLOCKS", 1)
+    monkeypatch.setattr(qp, "_blocks", None)
+    assert len(qp._row_blocks) == 1
+    H1, g1, _ = qp.numeric_data(p)
+    monkeypatch.setattr(qp, "_blocks", None)       # the cached window problem keeps its blocks
+    np.testing.assert_allclose(H, H1, rtol=0, atol=1e-12 * np.abs(H1).max())
+    np.testing.assert_allclose(g, g1, rtol=0, atol=1e-12 * np.abs(g1).max())
+    assert np.array_equal(H, H.T)
