@@ -391,29 +391,26 @@ class CrossingGraph:
             g = w[:n_a]
         u, ud, ua = state[:n], state[n:2 * n], state[2 * n:]
 
-        # V^T H(x) needs only the four DOFs of the element under the axle: gather the modes'
-        # values there (a symbolic index into a constant table) instead of a dense V^T H product
+        # V^T H(x) needs only the four DOFs of the element under the axle: read the modes'
+        # values there (a column of a constant table at a symbolic column index) instead of a
+        # dense V^T H product
         phi_full = np.zeros((2 * (beam.elements + 1), n_b))
         phi_full[beam.free_dofs] = beam.unit_mode_shapes
-        flat = phi_full.ravel()                     # row d: every mode's value at DOF d
-        # table k holds DOF 2e + k of element e at 2 n_b e: one index vector serves the four
-        modal_tables = [ca.MX(ca.DM(np.concatenate([flat[k * n_b:], np.zeros(k * n_b)])))
-                        for k in range(4)]
-        dof_block = ca.DM(np.arange(n_b))
+        modal_table = ca.MX(ca.DM(phi_full.T))      # column d: every mode's value at DOF d
 
         def coupling(xi):
             """V^T H(x) and V^T dH/dx(x) (Eqs. 3.36, 3.37, 3.45) for an axle at symbolic ``xi``:
-            the four DOF columns of the element gathered one by one and combined with the shape
+            the four DOF columns of the element, each read as one contiguous column (the
+            generated code offsets a pointer: no per-value index), combined with the shape
             values as scalars (elementwise vector operations, no strided product)."""
             l_e = beam.element_length
             e = ca.fmin(ca.fmax(ca.floor(xi / l_e), 0), beam.elements - 1)
             s = xi / l_e - e
             on = (xi >= 0) * (xi <= beam.span) * inv_s
             shape, slope = element_shapes(s, l_e)                              # Eqs. 3.17, 3.36
-            index = 2 * n_b * e + dof_block
             vh = vdh = 0
             for k in range(4):
-                col = modal_tables[k].get(False, index)
+                col = modal_table.get(False, ca.Slice(), 2 * e + k)
                 vh = vh + col * (shape[k] * on)
                 vdh = vdh + col * (slope[k] * on)
             return vh, vdh
