@@ -2,9 +2,8 @@
 
 Each cached or restructured piece is checked against an independent computation: the vehicle's
 frequencies against SciPy's generalised eigenproblem, the crossing's cached start against the
-CasADi functions called directly, the Woodbury system's small solve against ``numpy.linalg.solve``,
-the window's Phi against the scatter of :class:`CondensedWindow`'s triplets, and the window's
-row-block products against the dense ones.
+CasADi functions called directly, the window's Phi against the scatter of
+:class:`CondensedWindow`'s triplets, and the window's row-block products against the dense ones.
 """
 from __future__ import annotations
 
@@ -74,18 +73,6 @@ def test_the_cached_start_of_a_crossing_equals_the_casadi_functions_and_depends_
     assert not np.array_equal(on_span[1], first[0])            # the bridge takes the loads on the span
 
 
-@pytest.mark.parametrize("n", [1, 2, 3])
-def test_the_woodbury_small_solve_equals_a_dense_solve(n):
-    rng = np.random.default_rng(n)
-    S_num = np.eye(n) + 0.3 * rng.standard_normal((n, n))
-    r_num = rng.standard_normal(n)
-    S = [[ca.MX.sym(f"s{i}{j}") for j in range(n)] for i in range(n)]
-    r = [ca.MX.sym(f"r{i}") for i in range(n)]
-    f = ca.Function("f", [ca.vertcat(*sum(S, [])), ca.vertcat(*r)], [interaction._small_solve(S, r)])
-    got = np.asarray(f(S_num.ravel(), r_num)).ravel()
-    np.testing.assert_allclose(got, np.linalg.solve(S_num, r_num), rtol=0, atol=1e-13)
-
-
 @pytest.mark.parametrize("static", [True, False], ids=["usc", "tikhonov"])
 def test_the_direct_windows_phi_equals_the_scatter_of_the_condensed_triplets(static):
     qp, p = _packed_window(static)
@@ -102,7 +89,8 @@ def test_the_direct_windows_phi_equals_the_scatter_of_the_condensed_triplets(sta
     scatter = np.zeros((qp.W * qp.k, qp.W * qp.a))
     scatter[rr, cc] = np.concatenate([M_.ravel(order="F"), D.ravel(order="F")])[src]
     out = np.full(scatter.shape, np.nan, order="F")
-    assert np.array_equal(qp._phi(M_, D, out=out), scatter)
+    np.testing.assert_allclose(qp._phi(O, block("G"), D, out=out), scatter, rtol=0,
+                               atol=1e-13 * np.abs(scatter).max())
 
 
 @pytest.mark.parametrize("static", [True, False], ids=["usc", "tikhonov"])

@@ -592,19 +592,6 @@ def _newmark_update(du, ud, ua, a):
             a1 * du - _combination((a4, ud), (a5, ua)))
 
 
-def _small_solve(S, r):
-    """``S^-1 r`` for the n_axles x n_axles Woodbury system (lists of scalar expressions): by
-    Cramer's rule up to two axles (a handful of scalar operations, where a symbolic QR costs a
-    Householder factorisation a step), else ``casadi.solve``."""
-    if len(r) == 1:
-        return ca.vertcat(r[0] / S[0][0])
-    if len(r) == 2:
-        det = S[0][0] * S[1][1] - S[0][1] * S[1][0]
-        return ca.vertcat((S[1][1] * r[0] - S[0][1] * r[1]) / det,
-                          (S[0][0] * r[1] - S[1][0] * r[0]) / det)
-    return ca.solve(ca.blockcat(S), ca.vertcat(*r))
-
-
 def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_s, qphi_u, n_b, n_a,
                 h, a, axles, dcorr):
     """One Newmark step of Eq. 3.50 at its structural cost: O(n_b n_axles + n_axles^3).
@@ -668,7 +655,7 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
             r.append(kz[i] * (hy_i - yv[dofs[i]]) + cvv[i] * dy_i)
             S.append([(1.0 if i == j else 0.0) + kz[i] * (hb[i][j] + vinv[dofs[i], dofs[j]])
                       + cvv[i] * db[i][j] for j in range(n_a)])
-        t = _small_solve(S, r)
+        t = ca.solve(ca.blockcat(S), ca.vertcat(*r)) if n_a > 1 else ca.vertcat(r[0] / S[0][0])
         wts = [fb[j] - t[j] for j in range(n_a)]
         q_new = yb0
         for j in range(n_a):

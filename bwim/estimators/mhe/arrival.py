@@ -172,9 +172,13 @@ class ArrivalCost:
         Gq = G[ls, :, axes].T                                # (n, na): G_l[:, i] of each active load
         # Phi: row block i > l of load q (sample l) is Q F^(i-l-1) G_l[:, i] = row i - l - 1 of O G_q,
         # the block i = l is D_l[:, i], the blocks above are zero
-        shift = np.arange(kT)[:, None] - (ls[None, :] + 1) * k
-        Phi = np.where(shift >= 0, np.take_along_axis(O @ Gq, np.maximum(shift, 0), axis=0), 0.0)
-        Phi[ls[:, None] * k + np.arange(k)[None, :], np.arange(na)[:, None]] = np.asarray(D)[ls, :, axes]
+        # read from Z = [0; D; O G_q] (rows kT - k and kT), each column shifted up by its sample's
+        # (l + 1) k rows: zero above the block l, D_l on it, O G_q below
+        Z = np.zeros((2 * kT, na))
+        Z[kT:] = O @ Gq
+        Z[kT - k:kT] = np.asarray(D)[ls, :, axes].T
+        rows = np.arange(kT)[:, None] + kT - (ls[None, :] + 1) * k
+        Phi = Z[rows, np.arange(na)[None, :]]
         Cm = (powers @ G)[ls, :, axes].T                     # F^(T-1-l) G_l[:, i]
         pre[:kT, kT + n:] = Phi * self.sigma
         pre[kT:, kT + n:] = Cm * self.sigma

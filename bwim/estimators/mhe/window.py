@@ -604,10 +604,12 @@ class DirectWindow(CondensedWindow):
             self._blocks = [(lo * k, hi * k, ac + a * hi) for lo, hi in zip(edges[:-1], edges[1:])]
         return self._blocks
 
-    def _phi(self, M, D, out):
-        """Phi (W k, W a) from ``M = O G`` and D (:meth:`CondensedWindow._qp_data`): column
-        ``l a + i`` is ``D_l[:, i]`` at rows ``l k .. l k + k - 1`` and column ``l a + i`` of M
-        shifted down by ``(l + 1) k`` rows below it, zero above.  Placed in a column-major buffer
+    def _phi(self, O, G, D, out):
+        """Phi (W k, W a) from O, G and D (:meth:`CondensedWindow._qp_data`): column ``l a + i``
+        is ``D_l[:, i]`` at rows ``l k .. l k + k - 1`` and column ``l a + i`` of ``M = O G``
+        (``Q F^m G_l``) shifted down by ``(l + 1) k`` rows below it, zero above; so the load of
+        sample l needs only the first ``(W - 1 - l) k`` rows of M, and M is formed by column
+        blocks (:attr:`_row_blocks`) with the rows they need.  Placed in a column-major buffer
         ``Z = [0; D; M]`` (rows ``W k - k`` and ``W k``), Phi is the strided view whose column
         ``l a + i`` starts ``(l + 1) k`` rows higher in column ``l a + i`` of Z.  Written into
         ``out`` (W k, W a), column-major, column by column."""
@@ -615,7 +617,10 @@ class DirectWindow(CondensedWindow):
         wk = W * k
         Z = np.zeros((2 * wk, W * a), order="F")
         Z[wk - k:wk] = D
-        Z[wk:] = M
+        for lo, hi, _ in self._row_blocks:          # loads of samples lo / k .. hi / k - 1
+            rows = wk - lo - k                      # what the first of them needs
+            if rows > 0:
+                Z[wk:wk + rows, lo // k * a:hi // k * a] = O[:rows] @ G[:, lo // k * a:hi // k * a]
         step, col = Z.strides
         view = np.lib.stride_tricks.as_strided(Z[wk - k:], shape=(wk, a, W),
                                                strides=(step, col, col * a - k * step), writeable=False)
@@ -653,7 +658,7 @@ class DirectWindow(CondensedWindow):
         J = np.empty((W * k, nv), order="F")
         if ac:
             J[:, :ac] = O @ block("Psi")
-        self._phi(O @ G, D, out=J[:, ac:])                            # Q F^m G_l shifted, D_l
+        self._phi(O, G, D, out=J[:, ac:])                             # Q F^m G_l shifted, D_l
         r0 = block("z").ravel(order="F") - O @ block("xhat").ravel()
         # K = I + (O L)^T (O L) = I + L^T Gram L with the constant Gram = O^T O; with K = C C^T
         # and Y = C^-1 B: B^T K^-1 B = Y^T Y (a symmetric product) and KB = C^-T Y
