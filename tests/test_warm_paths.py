@@ -94,12 +94,12 @@ def test_the_direct_windows_phi_equals_the_scatter_of_the_condensed_triplets(sta
 
 
 @pytest.mark.parametrize("static", [True, False], ids=["usc", "tikhonov"])
-def test_the_direct_windows_row_blocks_give_the_dense_products(static, monkeypatch):
+def test_the_direct_windows_sample_blocks_give_the_dense_products(static, monkeypatch):
     qp, p = _packed_window(static)
     H, g, _ = qp.numeric_data(p)
-    monkeypatch.setattr(qp, "ROW_BLOCKS", 1)
+    monkeypatch.setattr(qp, "SAMPLE_BLOCKS", 1)
     monkeypatch.setattr(qp, "_blocks", None)
-    assert len(qp._row_blocks) == 1
+    assert len(qp._sample_blocks) == 1
     H1, g1, _ = qp.numeric_data(p)
     monkeypatch.setattr(qp, "_blocks", None)       # the cached window problem keeps its blocks
     np.testing.assert_allclose(H, H1, rtol=0, atol=1e-12 * np.abs(H1).max())

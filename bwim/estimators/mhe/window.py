@@ -591,17 +591,17 @@ class DirectWindow(CondensedWindow):
             self._r_rows = np.tile(np.arange(W) * a, a) + np.repeat(np.arange(a), W)
             self._r_cols = np.repeat(np.arange(a), W)
 
-    ROW_BLOCKS = 5
-    """Row blocks of the window in :meth:`numeric_data`'s products (fewer flops on the zeros of
-    ``Phi`` with more blocks, one BLAS call more each)."""
+    SAMPLE_BLOCKS = 5
+    """Blocks of the window's samples in :meth:`numeric_data`'s products (fewer flops on the
+    zeros of ``Phi`` with more blocks, one BLAS call more each)."""
 
     @property
-    def _row_blocks(self):
-        """``(first row, end row, columns reached)`` of each row block of ``J``."""
+    def _sample_blocks(self):
+        """``(first sample, end sample)`` of each block of the window's samples."""
         if getattr(self, "_blocks", None) is None:
-            k, a, W, ac = self.k, self.a, self.W, self.ac
-            edges = np.unique(np.linspace(0, W, min(self.ROW_BLOCKS, W) + 1).round().astype(int))
-            self._blocks = [(lo * k, hi * k, ac + a * hi) for lo, hi in zip(edges[:-1], edges[1:])]
+            W = self.W
+            edges = np.unique(np.linspace(0, W, min(self.SAMPLE_BLOCKS, W) + 1).round().astype(int))
+            self._blocks = list(zip(edges[:-1].tolist(), edges[1:].tolist()))
         return self._blocks
 
     def _phi(self, O, G, D, out):
@@ -609,7 +609,7 @@ class DirectWindow(CondensedWindow):
         is ``D_l[:, i]`` at rows ``l k .. l k + k - 1`` and column ``l a + i`` of ``M = O G``
         (``Q F^m G_l``) shifted down by ``(l + 1) k`` rows below it, zero above; so the load of
         sample l needs only the first ``(W - 1 - l) k`` rows of M, and M is formed by column
-        blocks (:attr:`_row_blocks`) with the rows they need.  Placed in a column-major buffer
+        blocks (:attr:`_sample_blocks`) with the rows they need.  Placed in a column-major buffer
         ``Z = [0; D; M]`` (rows ``W k - k`` and ``W k``), Phi is the strided view whose column
         ``l a + i`` starts ``(l + 1) k`` rows higher in column ``l a + i`` of Z.  Written into
         ``out`` (W k, W a), column-major, column by column."""
@@ -617,10 +617,10 @@ class DirectWindow(CondensedWindow):
         wk = W * k
         Z = np.zeros((2 * wk, W * a), order="F")
         Z[wk - k:wk] = D
-        for lo, hi, _ in self._row_blocks:          # loads of samples lo / k .. hi / k - 1
-            rows = wk - lo - k                      # what the first of them needs
+        for lo, hi in self._sample_blocks:
+            rows = (W - 1 - lo) * k                 # what the block's first load needs
             if rows > 0:
-                Z[wk:wk + rows, lo // k * a:hi // k * a] = O[:rows] @ G[:, lo // k * a:hi // k * a]
+                Z[wk:wk + rows, lo * a:hi * a] = O[:rows] @ G[:, lo * a:hi * a]
         step, col = Z.strides
         view = np.lib.stride_tricks.as_strided(Z[wk - k:], shape=(wk, a, W),
                                                strides=(step, col, col * a - k * step), writeable=False)
@@ -655,30 +655,32 @@ class DirectWindow(CondensedWindow):
 
         Q, G, D, L = block("Q"), block("G"), block("D"), block("L")
         O = self._observability(block("F"), Q)
-        J = np.empty((W * k, nv), order="F")
+        # E = [O | J | r0] (J = [O Psi | Phi]), column-major
+        wk = W * k
+        E = np.empty((wk, n + nv + 1), order="F")
+        E[:, :n] = O
         if ac:
-            J[:, :ac] = O @ block("Psi")
-        self._phi(O, G, D, out=J[:, ac:])                             # Q F^m G_l shifted, D_l
-        r0 = block("z").ravel(order="F") - O @ block("xhat").ravel()
+            E[:, n:n + ac] = O @ block("Psi")
+        self._phi(O, G, D, out=E[:, n + ac:n + nv])                  # Q F^m G_l shifted, D_l
+        E[:, n + nv] = block("z").ravel(order="F") - O @ block("xhat").ravel()      # r0
+        # P = E^T [J | r0] = [O^T J, O^T r0; J^T J, J^T r0; ...] by column blocks of J: the loads
+        # of samples lo.. reach only the rows from lo k on (Phi is block lower triangular), so
+        # each block's product runs over those rows alone
+        P = np.empty((n + nv + 1, nv + 1), order="F")
+        for lo, hi in self._sample_blocks:
+            c0, c1 = (0 if lo == 0 else ac + a * lo), ac + a * hi
+            np.matmul(E[lo * k:].T, E[lo * k:, n + c0:n + c1], out=P[:, c0:c1])
+        np.matmul(E.T, E[:, n + nv], out=P[:, nv])
         # K = I + (O L)^T (O L) = I + L^T Gram L with the constant Gram = O^T O; with K = C C^T
         # and Y = C^-1 B: B^T K^-1 B = Y^T Y (a symmetric product) and KB = C^-T Y
         K = L.T @ (self._gram @ L)
         K[np.diag_indices(n)] += 1.0
         C = scipy.linalg.cholesky(K, lower=True, check_finite=False)
-        # J^T J and O^T J by row blocks of the window: the rows of samples before l do not
-        # reach the load of sample l (Phi is block lower triangular), so each block's product
-        # takes only the columns it reaches
-        H = np.zeros((nv, nv))
-        OtJ = np.zeros((n, nv))
-        for lo, hi, cols in self._row_blocks:
-            Jr = J[lo:hi, :cols]
-            H[:cols, :cols] += Jr.T @ Jr
-            OtJ[:, :cols] += O[lo:hi].T @ Jr
-        B = L.T @ np.hstack([OtJ, (O.T @ r0)[:, None]])
+        B = L.T @ P[:n]                                               # (O L)^T [J | r0]
         Y = scipy.linalg.solve_triangular(C, B, lower=True, check_finite=False)
         Yv = Y[:, :nv]
-        H -= Yv.T @ Yv
-        grad = -(J.T @ r0 - Yv.T @ Y[:, nv])
+        H = P[n:n + nv, :nv] - Yv.T @ Yv
+        grad = -(P[n:n + nv, nv] - Yv.T @ Y[:, nv])
         rho = float(block("rho")[0, 0])
         idx = np.arange(ac, nv)
         H[idx, idx] += rho
