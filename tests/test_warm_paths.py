@@ -105,3 +105,31 @@ def test_the_direct_windows_sample_blocks_give_the_dense_products(static, monkey
     np.testing.assert_allclose(H, H1, rtol=0, atol=1e-12 * np.abs(H1).max())
     np.testing.assert_allclose(g, g1, rtol=0, atol=1e-12 * np.abs(g1).max())
     assert np.array_equal(H, H.T)
+
+
+def test_the_arrival_costs_block_moments_equal_the_state_recursion():
+    """ArrivalCost.block_moments after an advance: the T samples' moments Q X_j + D_j P_j with
+    X_{j+1} = F X_j + G_j P_j, stepped sample by sample."""
+    from test_mhe import small_record
+
+    _, rec, model, st, _ = small_record()
+    g = model.moment_scale
+    z = rec.measured_moments / g / 1e5
+    prior = M.ArrivalCost(st.F, st.Q / g, model.load_penalty(1e-2) / g**2, st.n_axles, True,
+                          F_blocks=st.F_blocks)
+    s, T = 30, 20
+    prior.advance(z[:s], st.G[:s], st.D[:s] / g, st.active[:s])
+    prior.advance(z[s:s + T], st.G[s:s + T], st.D[s:s + T] / g, st.active[s:s + T])
+    rng = np.random.default_rng(3)
+    X = rng.standard_normal(st.n_states)
+    loads = rng.standard_normal((T, st.n_axles))
+    got = prior.block_moments(X, loads)
+    P = np.where(st.active[s:s + T], loads, 0.0)
+    want = []
+    for q in range(T):
+        want.append(st.Q / g @ X + st.D[s + q] / g @ P[q])
+        X = st.F @ X + st.G[s + q] @ P[q]
+    want = np.array(want)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+    prior.step(z[s + T], st.G[s + T], st.D[s + T] / g, st.active[s + T])
+    assert prior.last_block is None                  # a step leaves no block to read

@@ -93,6 +93,7 @@ class ArrivalCost:
         self.seen = np.zeros(a, dtype=bool)
         self.steps = 0
         self._powers = {}
+        self.last_block = None      # (O_T, Phi, samples, axles) of the last advance
 
     def _f(self, X):
         """F X for X (n, m), in O(n m) with the modal model's four diagonal blocks."""
@@ -104,6 +105,7 @@ class ArrivalCost:
 
     def step(self, z, G, D, active):
         """Condition on sample j (z (k,), G (n, a), D (k, a), active (a,)) and move to j + 1."""
+        self.last_block = None
         F, Q, L = self.F, self.Q, self.L
         n, k = F.shape[0], Q.shape[0]
         act = np.flatnonzero(active)
@@ -131,6 +133,13 @@ class ArrivalCost:
             self.Psi = self._f(self.Psi) + G * active[None, :] - kbar @ Nc
         self.seen |= np.asarray(active, dtype=bool)
         self.steps += 1
+
+    def block_moments(self, X, loads) -> np.ndarray:
+        """The moments ``O_T X + Phi P`` (T, k) of the samples of the last :meth:`advance`, from
+        their first state ``X`` (n,) and loads ``loads`` (T, a) (the inactive ones are not read):
+        what T steps of ``Z_j = Q X_j + D_j P_j``, ``X_{j+1} = F X_j + G_j P_j`` give."""
+        O, Phi, ls, axes = self.last_block
+        return (O @ X + Phi @ np.asarray(loads)[ls, axes]).reshape(-1, self.Q.shape[0])
 
     def _block_matrices(self, T: int):
         """``O_T = [Q; Q F; ...; Q F^(T-1)]`` (T k, n), ``F^(T-1-l)`` for l = 0..T-1 stacked
@@ -180,6 +189,7 @@ class ArrivalCost:
         rows = np.arange(kT)[:, None] + kT - (ls[None, :] + 1) * k
         Phi = Z[rows, np.arange(na)[None, :]]
         Cm = (powers @ G)[ls, :, axes].T                     # F^(T-1-l) G_l[:, i]
+        self.last_block = (O, Phi, ls, axes)
         pre[:kT, kT + n:] = Phi * self.sigma
         pre[kT:, kT + n:] = Cm * self.sigma
         post = np.linalg.qr(pre.T, mode="r").T               # lower triangular (kT + n, kT + n)

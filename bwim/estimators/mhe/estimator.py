@@ -339,17 +339,22 @@ class MovingHorizonEstimator:
                     X = X + Psi @ sol.c
                 P_w = np.where(act_w, sol.loads, 0.0)
                 last = nxt if w + 1 < starts.size else s + W
-                for j in range(s, last):
-                    q = j - s
-                    final_int[j] = P_w[q]
-                    fitted[j] = (Qi @ X + Di[j] @ P_w[q]) * scale
-                    X = st.F @ X + st.G[j] @ P_w[q]
-                x_next = X
+                final_int[s:last] = P_w[:last - s]
+                moved = self.arrival and w + 1 < starts.size
+                if moved:                # move the prior to the next window's first sample
+                    prior.advance(zi[s:nxt], st.G[s:nxt], Di[s:nxt], active[s:nxt])
+                if moved and prior.last_block is not None:
+                    # the finalised samples' moments from the same block matrices:
+                    # O_T X + Phi P (ArrivalCost.block_moments); the state is not needed further
+                    fitted[s:nxt] = prior.block_moments(X, P_w[:nxt - s]) * scale
+                else:
+                    for j in range(s, last):
+                        q = j - s
+                        fitted[j] = (Qi @ X + Di[j] @ P_w[q]) * scale
+                        X = st.F @ X + st.G[j] @ P_w[q]
+                    x_next = X
                 last_c = sol.c
                 last_loads = P_w
-                # move the prior to the next window's first sample
-                if self.arrival and w + 1 < starts.size:
-                    prior.advance(zi[s:nxt], st.G[s:nxt], Di[s:nxt], active[s:nxt])
                 window_times[w] = time.perf_counter() - t0
         loads = np.where(active, final_int * ps, np.nan)
         last_window = np.where(active[N - W:], last_loads * ps, np.nan)
