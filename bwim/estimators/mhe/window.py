@@ -655,32 +655,35 @@ class DirectWindow(CondensedWindow):
 
         Q, G, D, L = block("Q"), block("G"), block("D"), block("L")
         O = self._observability(block("F"), Q)
-        # E = [O | J | r0] (J = [O Psi | Phi]), column-major
+        # E = [J | r0 | O] (J = [O Psi | Phi]), column-major
         wk = W * k
-        E = np.empty((wk, n + nv + 1), order="F")
-        E[:, :n] = O
+        E = np.empty((wk, nv + 1 + n), order="F")
         if ac:
-            E[:, n:n + ac] = O @ block("Psi")
-        self._phi(O, G, D, out=E[:, n + ac:n + nv])                  # Q F^m G_l shifted, D_l
-        E[:, n + nv] = block("z").ravel(order="F") - O @ block("xhat").ravel()      # r0
-        # P = E^T [J | r0] = [O^T J, O^T r0; J^T J, J^T r0; ...] by column blocks of J: the loads
-        # of samples lo.. reach only the rows from lo k on (Phi is block lower triangular), so
-        # each block's product runs over those rows alone
-        P = np.empty((n + nv + 1, nv + 1), order="F")
-        for lo, hi in self._sample_blocks:
-            c0, c1 = (0 if lo == 0 else ac + a * lo), ac + a * hi
-            np.matmul(E[lo * k:].T, E[lo * k:, n + c0:n + c1], out=P[:, c0:c1])
-        np.matmul(E.T, E[:, n + nv], out=P[:, nv])
+            E[:, :ac] = O @ block("Psi")
+        self._phi(O, G, D, out=E[:, ac:nv])                           # Q F^m G_l shifted, D_l
+        E[:, nv] = block("z").ravel(order="F") - O @ block("xhat").ravel()        # r0
+        E[:, nv + 1:] = O
+        # P = E^T [J | r0] = [J^T J, J^T r0; r0^T J, r0^T r0; O^T J, O^T r0] by column blocks of
+        # J: the loads of samples lo.. reach only the rows from lo k on (Phi is block lower
+        # triangular), so each block's product runs over those rows alone, and J^T J is formed on
+        # and below its diagonal blocks only (E's columns from the block's first on), then mirrored
+        P = np.empty((nv + 1 + n, nv + 1), order="F")
+        spans = [((0 if lo == 0 else ac + a * lo), ac + a * hi, lo * k) for lo, hi in self._sample_blocks]
+        for c0, c1, r in spans:
+            np.matmul(E[r:, c0:].T, E[r:, c0:c1], out=P[c0:, c0:c1])
+        for c0, c1, _ in spans:
+            P[c0:c1, c1:nv] = P[c1:nv, c0:c1].T
+        np.matmul(E.T, E[:, nv], out=P[:, nv])
         # K = I + (O L)^T (O L) = I + L^T Gram L with the constant Gram = O^T O; with K = C C^T
         # and Y = C^-1 B: B^T K^-1 B = Y^T Y (a symmetric product) and KB = C^-T Y
         K = L.T @ (self._gram @ L)
         K[np.diag_indices(n)] += 1.0
         C = scipy.linalg.cholesky(K, lower=True, check_finite=False)
-        B = L.T @ P[:n]                                               # (O L)^T [J | r0]
+        B = L.T @ P[nv + 1:]                                          # (O L)^T [J | r0]
         Y = scipy.linalg.solve_triangular(C, B, lower=True, check_finite=False)
         Yv = Y[:, :nv]
-        H = P[n:n + nv, :nv] - Yv.T @ Yv
-        grad = -(P[n:n + nv, nv] - Yv.T @ Y[:, nv])
+        H = P[:nv, :nv] - Yv.T @ Yv
+        grad = -(P[:nv, nv] - Yv.T @ Y[:, nv])
         rho = float(block("rho")[0, 0])
         idx = np.arange(ac, nv)
         H[idx, idx] += rho
