@@ -603,9 +603,10 @@ def _modal_step(q_all, qd_all, qa_all, x, g, v, coupling, fold, binv, ei_c, inv_
     is solved by the Woodbury identity, ``u = y - W S^-1 Z^T y`` with ``W = A^-1 U`` and the
     ``n_axles x n_axles`` matrix ``S = I + Z^T W``.  Every n_b-long operation is one of: the
     predictor solve ``y_b0 = A_b^-1 (M pred_m + C pred_c)`` (three folded diagonal factors
-    ``fold``), the gather and the 60x4 products of ``V^T H_i``, ``V^T dH_i`` (:func:`coupling`),
-    dot products of those with the state, and the updates of q, q', q''; the inner products the
-    Woodbury solve and the axle forces need are combined from these dots as scalars.
+    ``fold``), the four DOF columns read and combined into ``V^T H_i``, ``V^T dH_i``
+    (:func:`coupling`), dot products of those with the state, and the updates of q, q', q''; the
+    inner products the Woodbury solve and the axle forces need are combined from these dots as
+    scalars.
 
     ``axles`` is None for prescribed moving forces (``g`` the forces), else ``(axle_dofs, k, c,
     N, A_v^-1)``.  Returns ``(state_next, P, M)``.
