@@ -500,6 +500,73 @@ class LFMSettings:
         return tuple([(0.5, 6.0), (6.0, 40.0)][i] if i < 2 else (0.5, 40.0) for i in range(n))
 
 
+# ====================================================================== the joint geometry NLP
+GEOMETRY_WEIGHTINGS = ("noise", "none")
+
+
+@dataclass(frozen=True)
+class GeometrySettings:
+    """The joint geometry-and-weight NLP (:mod:`bwim.estimators.geometry`, issue 13 item 4).
+
+    Attributes
+    ----------
+    weighting : "noise" (default: each gauge's residual over its noise sigma, the maximum-likelihood
+        B of Eq. 3.55) or "none" (B = I).
+    acceleration : fit a constant acceleration per vehicle (default false: constant speed).
+    max_acceleration : its bound [m/s^2] (default 3).
+    min_spacing, max_spacing : bounds of each axle spacing [m] (default 0.8 and 12, the detection's).
+    weight_cap : upper bound of each axle weight [N] (default 1e6); the lower bound is 0.
+    min_speed, max_speed : speed bounds [m/s] (default 2 and 60); speed_range : the speed stays
+        within this fraction of its start (default 0.2); entry_range : the entry time within this of
+        its start [s] (default 0.5).
+    starts : Ipopt runs at the detection's count: the detection's estimate and up to 4 perturbed
+        (speed +-start_speed_step, entry +-1 sample); default 5.  start_speed_step default 0.02.
+    count_candidates : try K - 1 and K + 1 axles per vehicle, chosen by BIC (default true).
+    max_axles : largest count tried (default 9); split_spacing : the gap of a split axle [m]
+        (default 1.3, a tandem's).
+    max_samples : the event is decimated to at most this many samples (default 1500);
+        sample_bucket : padded to a multiple of this (default 256), so events share solvers.
+    solver_options : nlpsol options merged over the quiet, tight defaults.
+    """
+
+    weighting: str = _setting("noise")
+    acceleration: bool = _setting(False)
+    max_acceleration: float = _setting(3.0, "m/s^2")
+    min_spacing: float = _setting(0.8, "m")
+    max_spacing: float = _setting(12.0, "m")
+    weight_cap: float = _setting(1.0e6, "N")
+    min_speed: float = _setting(2.0, "m/s")
+    max_speed: float = _setting(60.0, "m/s")
+    speed_range: float = _setting(0.2)
+    entry_range: float = _setting(0.5, "s")
+    starts: int = _setting(5)
+    start_speed_step: float = _setting(0.02)
+    count_candidates: bool = _setting(True)
+    max_axles: int = _setting(9)
+    split_spacing: float = _setting(1.3, "m")
+    max_samples: int = _setting(1500)
+    sample_bucket: int = _setting(256)
+    solver_options: dict | None = _setting(None)
+
+    def __post_init__(self):
+        check_choice("weighting", self.weighting, GEOMETRY_WEIGHTINGS)
+        _set(self, "acceleration", check_bool("acceleration", self.acceleration))
+        _set(self, "count_candidates", check_bool("count_candidates", self.count_candidates))
+        for name in ("max_acceleration", "min_spacing", "max_spacing", "weight_cap", "min_speed", "max_speed",
+                     "speed_range", "entry_range", "start_speed_step", "split_spacing"):
+            _set(self, name, check_positive(f"geometry.{name}", getattr(self, name)))
+        for lo, hi in (("min_spacing", "max_spacing"), ("min_speed", "max_speed")):
+            if not getattr(self, hi) > getattr(self, lo):
+                raise ValueError(f"geometry.{hi} = {getattr(self, hi)!r} must exceed geometry.{lo} = "
+                                 f"{getattr(self, lo)!r}")
+        for name, low in (("starts", 1), ("max_axles", 2), ("max_samples", 16), ("sample_bucket", 1)):
+            value = getattr(self, name)
+            if not _is_whole(value) or value < low:
+                raise ValueError(f"geometry.{name} must be an integer >= {low}, got {shown(value)}")
+            _set(self, name, int(value))
+        _set(self, "solver_options", _check_options("solver_options", self.solver_options))
+
+
 # ====================================================================== resolution
 SETTINGS = {"static": StaticSettings, "dp": DPSettings, "dp-usc": DPSettings, "mhe": MHESettings,
             "lfm": LFMSettings}
