@@ -275,7 +275,14 @@ def build_solver(counts: tuple, n_samples: int, n_sensors: int, n_knots: int, ac
     return (*value, cached)
 
 
-def _predicted(xvars, counts, t, P, C, s, accel):
+def _hinge(u, width):
+    """max(0, u) averaged over a window of ``width`` (C1: quadratic within width/2 of the kink)."""
+    import casadi as ca
+
+    return ca.fmin(ca.fmax(u + 0.5 * width, 0), width) ** 2 / (2 * width) + ca.fmax(u - 0.5 * width, 0)
+
+
+def _predicted(xvars, counts, t, P, C, s, accel, width):
     """M_hat (n, k) as an MX expression of the unknowns (Eq. 3.57 with x_i(t) of the module)."""
     import casadi as ca
 
@@ -299,7 +306,7 @@ def _predicted(xvars, counts, t, P, C, s, accel):
         for i in range(K):
             if i:
                 offset = offset + d[i - 1]
-            h = ca.fmax(ca.repmat(base - offset, 1, m) - Pn, 0)
+            h = _hinge(ca.repmat(base - offset, 1, m) - Pn, width)
             pred = pred + (s * y[i]) * ca.mtimes(h, C)
     return pred
 
@@ -309,7 +316,7 @@ def _build(counts, n, k, m, accel, opts):
 
     nx = sum(_vehicle_sizes(counts, accel))
     x = ca.MX.sym("x", nx)
-    npar = n + 2 * n * k + m + m * k + 2
+    npar = n + 2 * n * k + m + m * k + 3
     p = ca.MX.sym("p", npar)
     t = p[0:n]
     z = ca.reshape(p[n:n + n * k], n, k)
@@ -317,8 +324,8 @@ def _build(counts, n, k, m, accel, opts):
     o = n + 2 * n * k
     P = ca.reshape(p[o:o + m], 1, m)
     C = ca.reshape(p[o + m:o + m + m * k], m, k)
-    s, scale = p[npar - 2], p[npar - 1]
-    r = ca.vec(w * (z - _predicted(x, counts, t, P, C, s, accel)))
+    s, scale, width = p[npar - 3], p[npar - 2], p[npar - 1]
+    r = ca.vec(w * (z - _predicted(x, counts, t, P, C, s, accel, width)))
     f = ca.sumsqr(r) / scale
     name = "bwim_geometry_" + "_".join(map(str, counts))
     solver = ca.nlpsol(name, "ipopt", {"x": x, "p": p, "f": f}, opts)
@@ -342,10 +349,11 @@ class _Event:
     scale: float
     span: float
     dt: float
+    width: float               # the hinges' smoothing width [m]
 
     def params(self) -> np.ndarray:
         return np.concatenate([self.t_rel, self.z.ravel(order="F"), self.w.ravel(order="F"),
-                               self.knots, self.slopes.ravel(order="F"), [self.s, self.scale]])
+                               self.knots, self.slopes.ravel(order="F"), [self.s, self.scale, self.width]])
 
 
 def _event_data(record, detection, influence_lines, settings) -> _Event:
@@ -383,8 +391,15 @@ def _event_data(record, detection, influence_lines, settings) -> _Event:
     z_max = float(np.max(np.abs(zs)))
     s = z_max / il_max if z_max > 0 and il_max > 0 else 1.0
     scale = float(np.sum((zb * wb) ** 2)) or 1.0
+    dt = float(ts[1] - ts[0])
+    if settings.kink_width is None:            # the distance an axle travels in one sample
+        speeds = [dv.speed_m_s for dv in detection.vehicles] or [settings.min_speed]
+        width = float(np.mean(speeds)) * dt
+    else:
+        width = float(settings.kink_width)
+    width = max(width, 1e-9 * float(influence_lines.extent[1]))
     return _Event(tr, float(ts[0]), n, step, zb, wb, knots, slopes, s, scale,
-                  float(influence_lines.extent[1]), float(ts[1] - ts[0]) if n > 1 else 1.0)
+                  float(influence_lines.extent[1]), dt, width)
 
 
 # ====================================================================== vehicle vectors
@@ -485,7 +500,7 @@ def _candidates(q: _Start, settings):
 
 
 # ====================================================================== the fit
-def _solve(starts, ev, settings, extra_starts: bool):
+def _solve(starts, ev, settings, extra_starts: bool, skip_first: bool = False):
     """Ipopt from ``starts`` (a list of vehicles) and its perturbations: the best result."""
     counts = tuple(q.K for q in starts)
     fn, res, jac, _ = build_solver(counts, ev.t_rel.size, ev.z.shape[1], ev.knots.size,
@@ -499,7 +514,7 @@ def _solve(starts, ev, settings, extra_starts: bool):
         for f_v, d_T in moves[:settings.starts - 1]:
             inits.append([_Start(q.T + d_T, q.v * f_v, q.a, q.d, q.w) for q in starts])
     best, n_runs, t_solve, iters = None, 0, 0.0, 0
-    for init in inits:
+    for init in inits[int(skip_first):]:
         x0 = np.clip(_pack(init, ev, settings.acceleration), lbx, ubx)
         t0 = time.perf_counter()
         sol = fn(x0=x0, p=p, lbx=lbx, ubx=ubx)
@@ -566,20 +581,18 @@ def fit_geometry(record, detection, influence_lines, settings: GeometrySettings 
         return GeometryFit((), rep, float("nan"), 0, time_s=time.perf_counter() - t_start, warnings=(warn,))
 
     current = [_from_detection(dv, settings) for dv in detection.vehicles]
-    runs = 0
-    sol = _solve(current, ev, settings, extra_starts=True)
-    runs += sol["runs"]
+    # the detection's counts from its estimate, then each vehicle's K - 1 and K + 1 (BIC), then the
+    # perturbed starts at the chosen counts
+    sol = _solve(current, ev, settings, extra_starts=False)
+    runs = sol["runs"]
     current = _unpack(sol["x"], sol["counts"], ev, settings.acceleration)
-    best_bic = _bic(sol, ev)
-    criteria = [dict() for _ in current]
-    for vi in range(len(current)):
-        criteria[vi][current[vi].K] = best_bic
+    best_bic = _bic(sol, ev) if sol["report"].success else math.inf
+    criteria = [{q.K: best_bic} for q in current]
     if settings.count_candidates:
         for vi in range(len(current)):
-            base_k = current[vi].K
-            tried = {base_k: best_bic}
+            tried = {current[vi].K: best_bic}
             for K, variants in _candidates(current[vi], settings).items():
-                if K == base_k:
+                if K in tried:
                     continue
                 for var in variants:
                     trial = list(current)
@@ -588,17 +601,16 @@ def fit_geometry(record, detection, influence_lines, settings: GeometrySettings 
                     runs += s2["runs"]
                     b = _bic(s2, ev) if s2["report"].success else math.inf
                     tried[K] = min(tried.get(K, math.inf), b)
-                    if b < best_bic:
+                    if b < best_bic or not sol["report"].success and s2["report"].success:
                         best_bic, sol = b, s2
                         current = _unpack(s2["x"], s2["counts"], ev, settings.acceleration)
             criteria[vi] = tried
-        # the chosen counts, polished from the perturbed starts
-        if tuple(q.K for q in current) != tuple(dv.axles for dv in detection.vehicles):
-            s2 = _solve(current, ev, settings, extra_starts=True)
-            runs += s2["runs"]
-            if s2["f"] <= sol["f"] or not sol["report"].success:
-                sol = s2
-                current = _unpack(s2["x"], s2["counts"], ev, settings.acceleration)
+    if settings.starts > 1:
+        s2 = _solve(current, ev, settings, extra_starts=True, skip_first=True)
+        runs += s2["runs"]
+        if (not s2["report"].success, s2["f"]) < (not sol["report"].success, sol["f"]):
+            sol = s2
+            current = _unpack(s2["x"], s2["counts"], ev, settings.acceleration)
     vehicles, fitted, event_res = _report(sol, current, criteria, ev, record, settings)
     return GeometryFit(tuple(vehicles), sol["report"], event_res, runs, "bic",
                        time.perf_counter() - t_start, fitted)
@@ -693,7 +705,9 @@ def _moments_numpy(vehicles, t, ev, accel):
     for veh in vehicles:
         xs = _axle_positions(veh, t, accel)
         for i in range(veh.K):
-            h = np.maximum(xs[:, i:i + 1] - ev.knots[None, :], 0.0)
+            u = xs[:, i:i + 1] - ev.knots[None, :]
+            h = (np.minimum(np.maximum(u + 0.5 * ev.width, 0.0), ev.width) ** 2 / (2 * ev.width)
+                 + np.maximum(u - 0.5 * ev.width, 0.0))
             out += veh.w[i] * (h @ ev.slopes)
     return out
 

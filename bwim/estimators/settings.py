@@ -525,7 +525,10 @@ class GeometrySettings:
     max_axles : largest count tried (default 9); split_spacing : the gap of a split axle [m]
         (default 1.3, a tandem's).
     max_samples : the event is decimated to at most this many samples (default 1500);
-        sample_bucket : padded to a multiple of this (default 256), so events share solvers.
+        sample_bucket : padded to a multiple of this (default 128), so events share solvers.
+    kink_width : each kink of the influence lines is averaged over this distance [m] (a C1 model,
+        :mod:`bwim.estimators.geometry`); default None: the distance the detected speed covers in
+        one (decimated) sample; 0 for the exact piecewise-linear lines.
     solver_options : nlpsol options merged over the quiet, tight defaults.
     """
 
@@ -545,7 +548,8 @@ class GeometrySettings:
     max_axles: int = _setting(9)
     split_spacing: float = _setting(1.3, "m")
     max_samples: int = _setting(1500)
-    sample_bucket: int = _setting(256)
+    sample_bucket: int = _setting(128)
+    kink_width: float | None = _setting(None, "m")
     solver_options: dict | None = _setting(None)
 
     def __post_init__(self):
@@ -564,6 +568,8 @@ class GeometrySettings:
             if not _is_whole(value) or value < low:
                 raise ValueError(f"geometry.{name} must be an integer >= {low}, got {shown(value)}")
             _set(self, name, int(value))
+        if self.kink_width is not None:
+            _set(self, "kink_width", check_nonnegative("geometry.kink_width", self.kink_width))
         _set(self, "solver_options", _check_options("solver_options", self.solver_options))
 
 
