@@ -80,7 +80,7 @@ from bwim.cache import StructureCache
 from bwim.estimate import SolverReport
 from bwim.estimators.options import freeze_options, merge_options
 from bwim.estimators.settings import GeometrySettings
-from bwim.trust import ResultWarning
+from bwim.trust import AXLE_WEIGHT_RANGE_N, ResultWarning
 
 __all__ = ["CODES", "FittedVehicle", "GeometryFit", "fit_geometry", "build_solver", "hinge_lines"]
 
@@ -97,6 +97,10 @@ fit is flagged."""
 
 MAX_WEIGHT_CORRELATION = 0.99
 """|correlation| of two axle weights of a vehicle above which its axles count as not separable."""
+
+MIN_AXLE_WEIGHT_N = AXLE_WEIGHT_RANGE_N[0]
+"""An axle weight below this (1 kN, :data:`bwim.trust.AXLE_WEIGHT_RANGE_N`: no road vehicle's axle)
+is flagged ``weight_not_positive``: at or near the bound 0, where a spurious axle's load goes."""
 
 BOUND_TOLERANCE = 1e-6
 """A value within this fraction of its bound's range sits at the bound."""
@@ -282,7 +286,7 @@ def _hinge(u, width):
     return ca.fmin(ca.fmax(u + 0.5 * width, 0), width) ** 2 / (2 * width) + ca.fmax(u - 0.5 * width, 0)
 
 
-def _predicted(xvars, counts, t, P, C, s, accel, width):
+def _predicted(xvars, counts, t, P, C, s, accel, tw, wmin):
     """M_hat (n, k) as an MX expression of the unknowns (Eq. 3.57 with x_i(t) of the module)."""
     import casadi as ca
 
@@ -295,6 +299,7 @@ def _predicted(xvars, counts, t, P, C, s, accel, width):
         pos += 2
         tau = t - T
         base = v * tau
+        width = v * tw + wmin          # the distance the vehicle covers in tw, at least wmin [m]
         if accel:
             base = base + 0.5 * xvars[pos] * tau ** 2
             pos += 1
@@ -315,8 +320,8 @@ def _build(counts, n, k, m, accel, opts):
     import casadi as ca
 
     nx = sum(_vehicle_sizes(counts, accel))
-    x = ca.MX.sym("x", nx)
-    npar = n + 2 * n * k + m + m * k + 3
+    x = ca.MX.sym("x", nx + 2 * k)             # the vehicles' unknowns, then AR(2) of each gauge
+    npar = n + 2 * n * k + m + m * k + k + 4
     p = ca.MX.sym("p", npar)
     t = p[0:n]
     z = ca.reshape(p[n:n + n * k], n, k)
@@ -324,13 +329,29 @@ def _build(counts, n, k, m, accel, opts):
     o = n + 2 * n * k
     P = ca.reshape(p[o:o + m], 1, m)
     C = ca.reshape(p[o + m:o + m + m * k], m, k)
-    s, scale, width = p[npar - 3], p[npar - 2], p[npar - 1]
-    r = ca.vec(w * (z - _predicted(x, counts, t, P, C, s, accel, width)))
+    o += m + m * k
+    a1 = ca.reshape(x[nx:nx + k], 1, k)
+    a2 = ca.reshape(x[nx + k:nx + 2 * k], 1, k)
+    g = ca.reshape(p[o:o + k], 1, k)
+    s, scale, tw, wmin = p[npar - 4], p[npar - 3], p[npar - 2], p[npar - 1]
+    e = w * (z - _predicted(x, counts, t, P, C, s, accel, tw, wmin))
+    # AR(2) prewhitening of each gauge's residual (a1 = a2 = 0, g = 1: plain weighted LS)
+    e = (e[2:, :] - ca.repmat(a1, n - 2, 1) * e[1:n - 1, :] - ca.repmat(a2, n - 2, 1) * e[0:n - 2, :])
+    r = ca.vec(ca.repmat(g, n - 2, 1) * e)
     f = ca.sumsqr(r) / scale
     name = "bwim_geometry_" + "_".join(map(str, counts))
+    J = ca.jacobian(r, x)
+    opts = dict(opts)
+    if opts.pop("gauss_newton", False):
+        # the Gauss-Newton Hessian 2 J^T J / scale (positive semi-definite; exact at a zero residual):
+        # one Jacobian of the residuals instead of a forward-over-reverse sweep a variable
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", 0)
+        hess = ca.Function(name + "_hess", [x, p, lam_f, lam_g], [ca.triu(2 * lam_f * ca.mtimes(J.T, J) / scale)],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        opts["hess_lag"] = hess
     solver = ca.nlpsol(name, "ipopt", {"x": x, "p": p, "f": f}, opts)
     res = ca.Function(name + "_r", [x, p], [r])
-    jac = ca.Function(name + "_J", [x, p], [ca.jacobian(r, x)])
+    jac = ca.Function(name + "_J", [x, p], [J])
     return solver, res, jac
 
 
@@ -349,11 +370,22 @@ class _Event:
     scale: float
     span: float
     dt: float
-    width: float               # the hinges' smoothing width [m]
+    tw: float                  # the hinges' smoothing: over the distance covered in tw [s],
+    wmin: float                # at least wmin [m]
+    ar1: np.ndarray = None     # (k,) AR(2) coefficients of the residual (the start), and
+    ar2: np.ndarray = None     # each gauge's innovations' weight (1)
+    gain: np.ndarray = None
+
+    def __post_init__(self):
+        k = self.z.shape[1]
+        self.ar1 = np.zeros(k) if self.ar1 is None else self.ar1
+        self.ar2 = np.zeros(k) if self.ar2 is None else self.ar2
+        self.gain = np.ones(k) if self.gain is None else self.gain
 
     def params(self) -> np.ndarray:
         return np.concatenate([self.t_rel, self.z.ravel(order="F"), self.w.ravel(order="F"),
-                               self.knots, self.slopes.ravel(order="F"), [self.s, self.scale, self.width]])
+                               self.knots, self.slopes.ravel(order="F"), self.gain,
+                               [self.s, self.scale, self.tw, self.wmin]])
 
 
 def _event_data(record, detection, influence_lines, settings) -> _Event:
@@ -392,14 +424,9 @@ def _event_data(record, detection, influence_lines, settings) -> _Event:
     s = z_max / il_max if z_max > 0 and il_max > 0 else 1.0
     scale = float(np.sum((zb * wb) ** 2)) or 1.0
     dt = float(ts[1] - ts[0])
-    if settings.kink_width is None:            # the distance an axle travels in one sample
-        speeds = [dv.speed_m_s for dv in detection.vehicles] or [settings.min_speed]
-        width = float(np.mean(speeds)) * dt
-    else:
-        width = float(settings.kink_width)
-    width = max(width, 1e-9 * float(influence_lines.extent[1]))
     return _Event(tr, float(ts[0]), n, step, zb, wb, knots, slopes, s, scale,
-                  float(influence_lines.extent[1]), dt, width)
+                  float(influence_lines.extent[1]), dt, settings.kink_samples * dt,
+                  1e-9 * float(influence_lines.extent[1]))
 
 
 # ====================================================================== vehicle vectors
@@ -421,10 +448,12 @@ def _pack(vehicles, ev, accel) -> np.ndarray:
     out = []
     for q in vehicles:
         out += [q.T - ev.t0, q.v] + ([q.a] if accel else []) + list(q.d) + list(q.w / ev.s)
-    return np.array(out, dtype=float)
+    return np.concatenate([out, ev.ar1, ev.ar2])
 
 
 def _unpack(x, counts, ev, accel):
+    k = ev.z.shape[1]
+    ev.ar1, ev.ar2 = np.array(x[x.size - 2 * k:x.size - k]), np.array(x[x.size - k:])   # warm start
     out, pos = [], 0
     for K in counts:
         T, v = x[pos] + ev.t0, x[pos + 1]
@@ -460,6 +489,11 @@ def _bounds(starts, ev, settings):
         lo += [0.0] * q.K
         hi += [settings.weight_cap / ev.s] * q.K
         names += [f"vehicle_{vi}.axle_weight_{i}" for i in range(1, q.K + 1)]
+    k = ev.z.shape[1]
+    on = settings.whitening == "ar2"
+    lo += [-1.99 * on] * k + [-0.99 * on] * k
+    hi += [1.99 * on] * k + [0.99 * on] * k
+    names += [f"ar1_{j}" for j in range(1, k + 1)] + [f"ar2_{j}" for j in range(1, k + 1)]
     return np.array(lo), np.array(hi), names
 
 
@@ -533,10 +567,15 @@ def _solve(starts, ev, settings, extra_starts: bool, skip_first: bool = False):
             "names": names, "res": res, "jac": jac, "p": p}
 
 
+def _residual(sol, ev):
+    k = ev.z.shape[1]
+    return np.asarray(sol["res"](sol["x"], sol["p"]), dtype=float).reshape(ev.t_rel.size - 2, k, order="F")[:ev.n - 2]
+
+
 def _bic(sol, ev) -> float:
-    m = ev.n * ev.z.shape[1]
+    m = (ev.n - 2) * ev.z.shape[1]
     e = max(sol["f"] * ev.scale, 1e-300)
-    q = sol["x"].size
+    q = int(np.sum(sol["ubx"] > sol["lbx"]))            # free unknowns (AR fixed at 0 without whitening)
     return float(m * math.log(e / m) + q * math.log(m))
 
 
@@ -590,20 +629,24 @@ def fit_geometry(record, detection, influence_lines, settings: GeometrySettings 
     criteria = [{q.K: best_bic} for q in current]
     if settings.count_candidates:
         for vi in range(len(current)):
+            # greedy: K - 1 and K + 1 of the current count, again from an accepted one
             tried = {current[vi].K: best_bic}
-            for K, variants in _candidates(current[vi], settings).items():
-                if K in tried:
-                    continue
-                for var in variants:
-                    trial = list(current)
-                    trial[vi] = var
-                    s2 = _solve(trial, ev, settings, extra_starts=False)
-                    runs += s2["runs"]
-                    b = _bic(s2, ev) if s2["report"].success else math.inf
-                    tried[K] = min(tried.get(K, math.inf), b)
-                    if b < best_bic or not sol["report"].success and s2["report"].success:
-                        best_bic, sol = b, s2
-                        current = _unpack(s2["x"], s2["counts"], ev, settings.acceleration)
+            improved = True
+            while improved:
+                improved = False
+                for K, variants in _candidates(current[vi], settings).items():
+                    if K in tried:
+                        continue
+                    for var in variants:
+                        trial = list(current)
+                        trial[vi] = var
+                        s2 = _solve(trial, ev, settings, extra_starts=False)
+                        runs += s2["runs"]
+                        b = _bic(s2, ev) if s2["report"].success else math.inf
+                        tried[K] = min(tried.get(K, math.inf), b)
+                        if b < best_bic or not sol["report"].success and s2["report"].success:
+                            best_bic, sol, improved = b, s2, True
+                            current = _unpack(s2["x"], s2["counts"], ev, settings.acceleration)
             criteria[vi] = tried
     if settings.starts > 1:
         s2 = _solve(current, ev, settings, extra_starts=True, skip_first=True)
@@ -621,7 +664,7 @@ def _report(sol, vehicles, criteria, ev, record, settings):
     x, p, counts = sol["x"], sol["p"], sol["counts"]
     k = ev.z.shape[1]
     nb = ev.t_rel.size
-    r = np.asarray(sol["res"](x, p), dtype=float).reshape(nb, k, order="F")[:ev.n]
+    r = _residual(sol, ev)
     J = np.asarray(sol["jac"](x, p), dtype=float)
     # Jacobian in physical units: the weights' columns are per y = w / s
     sizes = _vehicle_sizes(counts, settings.acceleration)
@@ -631,16 +674,19 @@ def _report(sol, vehicles, criteria, ev, record, settings):
         col_scale[pos + size - K:pos + size] = ev.s
         pos += size
     Jp = J / col_scale[None, :]
-    m, q = ev.n * k, x.size
+    free = np.flatnonzero(sol["ubx"] > sol["lbx"])
+    m, q = (ev.n - 2) * k, free.size
     rss = float(np.sum(r ** 2))
     s2 = rss / max(m - q, 1)
-    info = Jp.T @ Jp
+    info = Jp[:, free].T @ Jp[:, free]
+    cov = np.zeros((x.size, x.size))
     try:
-        cov = np.linalg.inv(info) * s2
-        if not np.all(np.isfinite(cov)):
+        cf = np.linalg.inv(info) * s2
+        if not np.all(np.isfinite(cf)):
             raise np.linalg.LinAlgError
     except np.linalg.LinAlgError:
-        cov = np.full((q, q), np.nan)
+        cf = np.full((q, q), np.nan)
+    cov[np.ix_(free, free)] = cf
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     # model moments at every sample of the record (for plots and summaries)
     t_all = np.asarray(record.t, dtype=float)
@@ -706,8 +752,9 @@ def _moments_numpy(vehicles, t, ev, accel):
         xs = _axle_positions(veh, t, accel)
         for i in range(veh.K):
             u = xs[:, i:i + 1] - ev.knots[None, :]
-            h = (np.minimum(np.maximum(u + 0.5 * ev.width, 0.0), ev.width) ** 2 / (2 * ev.width)
-                 + np.maximum(u - 0.5 * ev.width, 0.0))
+            width = veh.v * ev.tw + ev.wmin
+            h = (np.minimum(np.maximum(u + 0.5 * width, 0.0), width) ** 2 / (2 * width)
+                 + np.maximum(u - 0.5 * width, 0.0))
             out += veh.w[i] * (h @ ev.slopes)
     return out
 
@@ -720,10 +767,11 @@ def _with_warnings(fv: FittedVehicle, number: int, success: bool, status: str, s
     if not success:
         ws.append(ResultWarning("geometry_solve_failed", f"{name}: Ipopt did not solve the joint NLP "
                                                          f"(status {status}); the values are its last iterate"))
-    low = [b.split(":")[0] for b in fv.active_bounds if b.startswith("axle_weight") and b.endswith(":lower")]
+    low = [f"axle_weight_{i}" for i, w in enumerate(fv.axle_weights_N, 1) if not w >= MIN_AXLE_WEIGHT_N]
     if low:
-        ws.append(ResultWarning("weight_not_positive", f"{name}: {', '.join(low)} at 0 kN (the fit wants a "
-                                                       f"negative load: a spurious axle or a wrong geometry)"))
+        ws.append(ResultWarning("weight_not_positive", f"{name}: {', '.join(low)} below "
+                                                       f"{MIN_AXLE_WEIGHT_N / 1e3:g} kN (at the bound 0: the fit "
+                                                       f"wants a negative load; a spurious axle or a wrong geometry)"))
     high = [b.split(":")[0] for b in fv.active_bounds if b.startswith("axle_weight") and b.endswith(":upper")]
     if high:
         ws.append(ResultWarning("weight_at_bound", f"{name}: {', '.join(high)} at the cap "

@@ -502,6 +502,7 @@ class LFMSettings:
 
 # ====================================================================== the joint geometry NLP
 GEOMETRY_WEIGHTINGS = ("noise", "none")
+GEOMETRY_WHITENINGS = ("ar2", "none")
 
 
 @dataclass(frozen=True)
@@ -512,6 +513,8 @@ class GeometrySettings:
     ----------
     weighting : "noise" (default: each gauge's residual over its noise sigma, the maximum-likelihood
         B of Eq. 3.55) or "none" (B = I).
+    whitening : "ar2" (default: each gauge's residual prewhitened by an AR(2) model fitted to the
+        residual of a first fit, the likelihood of correlated errors) or "none".
     acceleration : fit a constant acceleration per vehicle (default false: constant speed).
     max_acceleration : its bound [m/s^2] (default 3).
     min_spacing, max_spacing : bounds of each axle spacing [m] (default 0.8 and 12, the detection's).
@@ -519,20 +522,22 @@ class GeometrySettings:
     min_speed, max_speed : speed bounds [m/s] (default 2 and 60); speed_range : the speed stays
         within this fraction of its start (default 0.2); entry_range : the entry time within this of
         its start [s] (default 0.5).
-    starts : Ipopt runs at the detection's count: the detection's estimate and up to 4 perturbed
-        (speed +-start_speed_step, entry +-1 sample); default 5.  start_speed_step default 0.02.
+    starts : Ipopt runs at the chosen counts: the best candidate's solution and up to 4 perturbed
+        starts (speed +-start_speed_step, then entry +-1 sample); default 3.  start_speed_step
+        default 0.02.
     count_candidates : try K - 1 and K + 1 axles per vehicle, chosen by BIC (default true).
     max_axles : largest count tried (default 9); split_spacing : the gap of a split axle [m]
         (default 1.3, a tandem's).
-    max_samples : the event is decimated to at most this many samples (default 1500);
+    max_samples : the event is decimated to at most this many samples (default 800);
         sample_bucket : padded to a multiple of this (default 128), so events share solvers.
-    kink_width : each kink of the influence lines is averaged over this distance [m] (a C1 model,
-        :mod:`bwim.estimators.geometry`); default None: the distance the detected speed covers in
-        one (decimated) sample; 0 for the exact piecewise-linear lines.
+    kink_samples : each kink of the influence lines is averaged over the distance the vehicle
+        covers in this many (decimated) samples (a C1 model, :mod:`bwim.estimators.geometry`);
+        default 1; 0 for the exact piecewise-linear lines.
     solver_options : nlpsol options merged over the quiet, tight defaults.
     """
 
     weighting: str = _setting("noise")
+    whitening: str = _setting("ar2")
     acceleration: bool = _setting(False)
     max_acceleration: float = _setting(3.0, "m/s^2")
     min_spacing: float = _setting(0.8, "m")
@@ -542,18 +547,19 @@ class GeometrySettings:
     max_speed: float = _setting(60.0, "m/s")
     speed_range: float = _setting(0.2)
     entry_range: float = _setting(0.5, "s")
-    starts: int = _setting(5)
+    starts: int = _setting(3)
     start_speed_step: float = _setting(0.02)
     count_candidates: bool = _setting(True)
     max_axles: int = _setting(9)
     split_spacing: float = _setting(1.3, "m")
-    max_samples: int = _setting(1500)
+    max_samples: int = _setting(800)
     sample_bucket: int = _setting(128)
-    kink_width: float | None = _setting(None, "m")
+    kink_samples: float = _setting(1.0)
     solver_options: dict | None = _setting(None)
 
     def __post_init__(self):
         check_choice("weighting", self.weighting, GEOMETRY_WEIGHTINGS)
+        check_choice("whitening", self.whitening, GEOMETRY_WHITENINGS)
         _set(self, "acceleration", check_bool("acceleration", self.acceleration))
         _set(self, "count_candidates", check_bool("count_candidates", self.count_candidates))
         for name in ("max_acceleration", "min_spacing", "max_spacing", "weight_cap", "min_speed", "max_speed",
@@ -568,8 +574,7 @@ class GeometrySettings:
             if not _is_whole(value) or value < low:
                 raise ValueError(f"geometry.{name} must be an integer >= {low}, got {shown(value)}")
             _set(self, name, int(value))
-        if self.kink_width is not None:
-            _set(self, "kink_width", check_nonnegative("geometry.kink_width", self.kink_width))
+        _set(self, "kink_samples", check_nonnegative("geometry.kink_samples", self.kink_samples))
         _set(self, "solver_options", _check_options("solver_options", self.solver_options))
 
 
