@@ -528,6 +528,68 @@ def explain_lfm(problem, record, how="record", settings=None) -> Explanation:
 
 
 # ====================================================================== entry points
+# ====================================================================== the joint geometry NLP
+def explain_geometry(problem, record, how="record", settings=None) -> Explanation:
+    """The joint geometry-and-weight NLP (:mod:`bwim.estimators.geometry`) as :func:`fit_geometry`
+    builds it for ``record``: the vehicles the detection (:func:`bwim.axle_detection.detect_axles`)
+    finds in it, else the problem's passages, with the closed-form lines (Eq. 3.56)."""
+    from bwim.axle_detection import detect_axles
+    from bwim.estimators import geometry
+    from bwim.estimators.settings import GeometrySettings
+    from bwim.influence import closed_form
+
+    settings = settings or GeometrySettings()
+    span = problem.bridge.span
+    det = detect_axles(record, span, axle_detectors=problem.axle_detectors,
+                       sensor_positions=problem.sensor_positions)
+    counts = tuple(v.axles for v in det.vehicles) or tuple(len(p.axle_offsets) for p in problem.passages) or (2,)
+    found = "found by the detection" if det.vehicles else "the problem's passages (the detection found none)"
+    il = closed_form(span, problem.sensor_positions)
+    ev = geometry._event_data(record, det, il, settings)
+    nb, k, m = ev.t_rel.size, ev.z.shape[1], ev.knots.size
+    fn, _, _, cached = geometry.build_solver(counts, nb, k, m, settings.acceleration, settings.solver_options)
+    pats, sizes = describe_casadi_solver(fn)
+    nveh = sizes["x"] - 2 * k
+    acc = " a [m/s^2]," if settings.acceleration else ""
+    ex = Explanation(
+        method="geometry",
+        title=f"bwim explain: the joint geometry-and-weight NLP (issue 13 item 4; Eq. 3.57 with unknown "
+              f"geometry), {problem.source.name if problem.source else 'problem'}",
+        record=f"{how}: {record.n_samples} samples at {record.sampling_rate:.4g} Hz, {record.n_sensors} "
+               f"sensor(s); vehicles {found}: {', '.join(map(str, counts))} axle(s)",
+        variables=[{"name": "vehicles", "size": nveh,
+                    "meaning": f"per vehicle: T [s], v [m/s],{acc} spacings d_1..d_(K-1) [m], scaled weights "
+                               f"y_i = w_i / s (s = {ev.s:.4g} N)"},
+                   {"name": "AR(2)", "size": 2 * k,
+                    "meaning": f"a_1j, a_2j: each gauge's residual prewhitening "
+                               f"({'fitted' if settings.whitening == 'ar2' else 'fixed at 0'})"}],
+        parameters=[{"name": "t, Z, W", "size": nb * (1 + 2 * k),
+                     "meaning": f"{ev.n} samples (decimated by {ev.step}, padded to {nb}): times, moments "
+                                f"[N m], residual weights 1/sigma_j (Eq. 3.55's B)"},
+                    {"name": "p, c", "size": m * (1 + k),
+                     "meaning": f"influence lines as hinges: {m} knots [m] and their slope changes"},
+                    {"name": "g, s, scale, tw, wmin", "size": k + 4, "meaning": "gains, scales, kink smoothing"}],
+        objective=[{"name": "E / scale", "size": (nb - 2) * k,
+                    "meaning": "sum_jt (e_jt - a_1j e_j,t-1 - a_2j e_j,t-2)^2, e_jt = (Z_j(t) - sum_i w_i "
+                               "IL_j(x_i(t))) / sigma_j, x_i(t) = v (t - T) - (d_1 + .. + d_(i-1))"}],
+        constraints=[{"name": "g", "size": sizes["g"], "meaning": "no general constraints"},
+                     {"name": "bounds", "size": sizes["x"],
+                      "meaning": f"{settings.min_spacing:g} <= d <= {settings.max_spacing:g} m, 0 <= w <= "
+                                 f"{settings.weight_cap:g} N, v within {100 * settings.speed_range:g} % and T "
+                                 f"within {settings.entry_range:g} s of the start, |a_1| <= 1.99, |a_2| <= 0.99"}],
+        solver=f"casadi.nlpsol {fn.name()!r}, plugin ipopt ({fn.class_name()}); "
+               f"{'taken from the estimator cache' if cached else 'built now and cached for the estimator'}",
+        options=geometry.merge_options(dict(geometry._IPOPT_OPTIONS), settings.solver_options),
+        patterns=pats,
+        notes=["nonconvex: the influence lines are evaluated at unknown positions; Ipopt runs from the "
+               f"detection's estimate, {settings.starts} start(s) at the chosen counts",
+               "the axle count of each vehicle: K - 1, K, K + 1 around the detection's, chosen by "
+               "BIC = m ln(E/m) + q ln(m)",
+               f"built once per (axle counts, {nb} samples, {k} gauges, {m} knots): the data are parameters"])
+    ex.solver_function = fn
+    return ex
+
+
 def explain(problem, record=None, method: str = "static", how: str = "record", **options) -> Explanation:
     """The :class:`Explanation` of ``method`` on ``problem`` (``record`` by default from
     :func:`record_for`) with the estimator's settings: the problem's, with ``options``
@@ -536,8 +598,14 @@ def explain(problem, record=None, method: str = "static", how: str = "record", *
     ``print()`` it for the text :func:`format_text` gives."""
     from bwim.estimators.settings import settings_for
 
-    if method not in ("static", "dp", "dp-usc", "mhe", "lfm"):
-        raise ValueError(f"explain: method must be static, dp, dp-usc, mhe or lfm, got {method!r}")
+    if method not in ("static", "dp", "dp-usc", "mhe", "lfm", "geometry"):
+        raise ValueError(f"explain: method must be static, dp, dp-usc, mhe, lfm or geometry, got {method!r}")
+    if method == "geometry":
+        from bwim.estimators.settings import GeometrySettings
+
+        if record is None:
+            record, how = record_for(problem)
+        return explain_geometry(problem, record, how, GeometrySettings(**options))
     settings = settings_for(method, problem, **options)
     if record is None:
         record, how = record_for(problem)

@@ -116,15 +116,16 @@ def main():
                         il = closed_form(SPAN, p.sensor_positions)
                         t0 = time.process_time()
                         evs = find_events(rec)
-                        found, nlp_from_truth = [], None
+                        found, nlp_from_truth, el = [], None, 0.0
                         for ev, er in event_records(rec, evs, sensor_positions=p.sensor_positions):
                             a = detect_axles(er, SPAN, axle_detectors=p.axle_detectors, sigma=evs.noise_sigma)
+                            t1 = time.process_time()
                             fit = fit_geometry(er, a, il, whitening=args.whitening)
+                            el += time.process_time() - t1          # the NLP alone (builds included)
                             found += list(fit.vehicles)
                             if nlp_from_truth is None and ev.start <= truth.entry_time <= ev.end:
                                 nlp_from_truth = fit_geometry(er, perturbed(truth, a), il, count_candidates=False,
                                                               whitening=args.whitening)
-                        el = time.process_time() - t0
                         line = f"{name:16s} {speed:3.0f} {road:6s} {noise:4.2f} {int(det):3d} | {len(found):2d} "
                         nt = (nlp_from_truth.vehicles[0] if nlp_from_truth is not None and nlp_from_truth.vehicles
                               else None)
@@ -164,8 +165,8 @@ def main():
               f"|speed| max {mx(E[:, 0]):.3f} % (line 0.5); |entry| max {mx(E[:, 1]):.1f} ms (line 5); "
               f"spacing>=2.5 max {mx(E[:, 2]):.3f} m (line 0.10); spacing<2.5 max {mx(E[:, 3]):.3f} m; "
               f"|gross - Method I| max {mx(E[:, 4]):.2f} pp (line 1); axle max on smooth/ISO-A "
-              f"{mx(Esa[:, 5]):.1f} % (line 10, with detectors); fit time median "
-              f"{np.median([q[5] for q in r]):.2f} s cpu per record")
+              f"{mx(Esa[:, 5]):.1f} % (line 10, with detectors); NLP cpu time per vehicle "
+              f"median {np.median([q[5] for q in r]):.2f} s, max {np.max([q[5] for q in r]):.2f} s (builds included)")
         print(f"   from the perturbed truth: count exact {sum(q[4][0] for q in r)}/{len(r)}; |speed| max "
               f"{mx(N[:, 0]):.3f} %; |entry| max {mx(N[:, 1]):.1f} ms; spacing>=2.5 max {mx(N[:, 2]):.3f} m; "
               f"<2.5 max {mx(N[:, 3]):.3f} m; |gross - Method I| max {mx(N[:, 4]):.2f} pp")

@@ -203,3 +203,20 @@ def test_an_event_without_vehicles_says_so():
 def test_geometry_settings_refuse_bad_values_naming_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         GeometrySettings(**{field: value})
+
+
+def test_explain_prints_the_geometry_nlp_with_its_sizes():
+    from bwim.explanation import explain, format_text
+    from bwim.model.bridge import BridgeParameters
+    from tests.factories import geometry_problem
+
+    bridge = BridgeParameters(span=SPAN, flexural_rigidity=1.274916e11, mass_per_length=12000.0,
+                              damping_ratio=0.02, elements=10)
+    problem = geometry_problem(bridge, GAUGES, TRUCK["spacings"], TRUCK["speed"], sampling_rate=FS)
+    rec = static_record(**TRUCK, sigma=1e3)
+    ex = explain(problem, rec, "geometry", "a static record")
+    assert ex.method == "geometry"
+    # one 3-axle vehicle: T, v, 2 spacings, 3 weights; 2 AR coefficients a gauge
+    assert ex.sizes() == {"vehicles": 7, "AR(2)": 6}
+    text = format_text(ex)
+    assert "Hessian of the Lagrangian: 13 x 13" in text and "BIC" in text

@@ -18,9 +18,10 @@ def add_parser(sub) -> None:
     from bwim.estimators.mhe import DEFAULT_WINDOW_MAX, DEFAULT_WINDOW_S
     from bwim.estimators.settings import MHE_DEFAULT_SOLVER, MHE_SOLVERS, STATIC_SOLVERS
 
-    p.add_argument("--method", default="static", choices=METHOD_CHOICES,
+    p.add_argument("--method", default="static", choices=METHOD_CHOICES + ("geometry",),
                    help="the estimator whose problem is shown: static (Method I, default), dp, "
-                        "dp-usc, mhe (one window) or lfm (the augmented model and the likelihood NLP)")
+                        "dp-usc, mhe (one window), lfm (the augmented model and the likelihood NLP) or "
+                        "geometry (the joint geometry-and-weight NLP)")
     p.add_argument("--solver", default=None,
                    help=f"static: {' or '.join(STATIC_SOLVERS)} (default {STATIC_SOLVERS[0]}); "
                         f"mhe: {', '.join(MHE_SOLVERS)} (default {MHE_DEFAULT_SOLVER})")
@@ -49,7 +50,11 @@ def run(args) -> int:
     out = OutputFolder(args.out or Path("out") / "explain", (name,)) if args.plot else None
     problem = load_problem(args.problem)
     opts = estimator_options(args)              # the flags given, as for bwim identify
-    settings_for(args.method, problem, **opts)  # refuse one the method does not take, first
+    if args.method == "geometry":
+        if opts:
+            raise ValueError(f"explain --method geometry takes none of {', '.join(sorted(opts))}")
+    else:
+        settings_for(args.method, problem, **opts)  # refuse one the method does not take, first
     record, how = record_for(problem, args.measurements)
     ex = explain(problem, record, args.method, how, **opts)
     sys.stdout.write(format_text(ex))
