@@ -6,7 +6,8 @@ detectors at 1 m and L - 1 m) a one-vehicle traffic record (200 Hz, 10 elements)
 then events -> detect_axles -> fit_geometry, the geometry not given.  Printed per case: vehicles
 found, axle count (fit/truth), speed error [%], entry error [ms], the largest spacing error [m]
 of the spacings >= 2.5 m and < 2.5 m, the gross error minus Method I's given the true geometry
-(bwim.identify static on the true problem) [percentage points of the true gross], the largest
+(bwim.identify static on the true problem) [percentage points of the true gross], the gross
+error against the truth of the fit (G) and of Method I (G_I) [%], the largest
 single-axle error [%], the fit's warnings and its time [s].  Column "nlp": the same fit started
 from the true geometry perturbed (speed +3 %, entry +30 ms, spacings +0.3 m) instead of the
 detection, to tell detection failures from NLP failures (its count, speed error, largest
@@ -78,6 +79,7 @@ def errors(fv, truth, gross_ref):
     dv = 100 * (fv.speed_m_s / truth.speed - 1)
     dT = 1000 * (fv.entry_time_s - truth.entry_time)
     dG = 100 * (fv.gross_weight_N - gross_ref) / truth.gross_weight
+    dGt = 100 * (fv.gross_weight_N / truth.gross_weight - 1)
     long_e = short_e = ax_e = np.nan
     if fv.axles == truth.axles:
         sp = np.array(truth.spacings)
@@ -85,7 +87,7 @@ def errors(fv, truth, gross_ref):
         long_e = float(np.max(e[sp >= 2.5])) if np.any(sp >= 2.5) else np.nan
         short_e = float(np.max(e[sp < 2.5])) if np.any(sp < 2.5) else np.nan
         ax_e = float(np.max(np.abs(np.array(fv.axle_weights_N) / np.array(truth.axle_weights) - 1))) * 100
-    return dv, dT, long_e, short_e, dG, ax_e
+    return dv, dT, long_e, short_e, dG, ax_e, dGt
 
 
 def main():
@@ -135,10 +137,10 @@ def main():
                             ntxt = (f"{nt.axles:3d} {e[0]:+6.2f} {np.nanmax([e[2], e[3]]):5.2f} {e[4]:+6.2f}")
                             nrow = (nt.axles == truth.axles, e)
                         else:
-                            nrow = (False, (np.nan,) * 6)
+                            nrow = (False, (np.nan,) * 7)
                         if not found:
                             print(line + "  none", flush=True)
-                            rows.append((det, road, False, (np.nan,) * 6, nrow, el))
+                            rows.append((det, road, False, (np.nan,) * 7, nrow, el))
                             continue
                         fv = min(found, key=lambda f: abs(f.entry_time_s - truth.entry_time))
                         ok = fv.axles == truth.axles and len(found) == 1
@@ -146,7 +148,8 @@ def main():
                         rows.append((det, road, ok, e, nrow, el))
                         codes = ",".join(sorted({w.code for f in found for w in f.warnings}))
                         print(line + f"{fv.axles:2d}/{truth.axles:<2d} {e[0]:+6.2f} {e[1]:+6.1f} {e[2]:7.3f} "
-                              f"{e[3]:6.3f} {e[4]:+6.2f} {e[5]:5.1f} {el:5.2f} | {ntxt} | {codes}", flush=True)
+                              f"{e[3]:6.3f} {e[4]:+6.2f} {e[6]:+6.2f} {100 * (ref.gross_weight / truth.gross_weight - 1):+6.2f} "
+                              f"{e[5]:5.1f} {el:5.2f} | {ntxt} | {codes}", flush=True)
                         loads.append(os.getloadavg()[0])
     print()
     for det in (False, True):
@@ -164,7 +167,8 @@ def main():
         print(f"detectors={det}: {len(r)} cases; count exact {sum(q[2] for q in r)}/{len(r)}; "
               f"|speed| max {mx(E[:, 0]):.3f} % (line 0.5); |entry| max {mx(E[:, 1]):.1f} ms (line 5); "
               f"spacing>=2.5 max {mx(E[:, 2]):.3f} m (line 0.10); spacing<2.5 max {mx(E[:, 3]):.3f} m; "
-              f"|gross - Method I| max {mx(E[:, 4]):.2f} pp (line 1); axle max on smooth/ISO-A "
+              f"|gross - Method I| max {mx(E[:, 4]):.2f} pp (line 1), median {np.nanmedian(np.abs(E[:, 4])):.2f}; "
+              f"|gross - truth| max {mx(E[:, 6]):.2f} %; axle max on smooth/ISO-A "
               f"{mx(Esa[:, 5]):.1f} % (line 10, with detectors); NLP cpu time per vehicle "
               f"median {np.median([q[5] for q in r]):.2f} s, max {np.max([q[5] for q in r]):.2f} s (builds included)")
         print(f"   from the perturbed truth: count exact {sum(q[4][0] for q in r)}/{len(r)}; |speed| max "

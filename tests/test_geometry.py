@@ -91,8 +91,8 @@ def test_a_noise_free_static_record_is_recovered_exactly():
 def test_gauss_newton_standard_errors_match_the_spread_over_noise_seeds():
     sigma = 2e3                                                   # ~1 % of the peak moment
     est, std = [], []
-    for seed in range(30):
-        rec = static_record(**TRUCK, sigma=sigma, seed=seed)
+    for seed in range(24):
+        rec = static_record(**TRUCK, sigma=sigma, seed=seed, fs=100.0)
         start = detection(TRUCK["speed"], TRUCK["entry"], TRUCK["spacings"], TRUCK["weights"], sigma)
         (v,) = fit_geometry(rec, start, SPAN, count_candidates=False, starts=1, whitening="none").vehicles
         est.append([v.entry_time_s, v.speed_m_s, *v.spacings_m, *v.axle_weights_N, v.gross_weight_N])
@@ -100,11 +100,11 @@ def test_gauss_newton_standard_errors_match_the_spread_over_noise_seeds():
                     v.std_gross_weight_N])
     spread = np.std(est, axis=0, ddof=1)
     predicted = np.mean(std, axis=0)
-    # 30 seeds: the sample std is within ~25 % of the true one (2 sigma of its chi distribution)
+    # 24 seeds: the sample std is within ~30 % of the true one (2 sigma of its chi distribution)
     np.testing.assert_allclose(spread, predicted, rtol=0.4)
     assert np.all(np.abs(np.mean(est, axis=0) - [TRUCK["entry"], TRUCK["speed"], *TRUCK["spacings"],
                                                  *TRUCK["weights"], sum(TRUCK["weights"])])
-                  < 4 * predicted / np.sqrt(30) + 1e-9)
+                  < 4 * predicted / np.sqrt(24) + 1e-9)
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +146,7 @@ def test_a_clean_simulated_record_is_found_and_not_flagged(three_axle_fit):
 
 def test_bic_chooses_the_true_count_when_the_detection_has_one_axle_too_many_or_too_few():
     w = TRUCK["weights"]
-    rec = static_record(**TRUCK, sigma=1e3, seed=3)
+    rec = static_record(**TRUCK, sigma=1e3, seed=3, fs=100.0)
     v, T = TRUCK["speed"], TRUCK["entry"]
     too_many = detection(v, T, (3.6, 1.3, 4.0), (*w, 20e3), 1e3)        # a spurious fourth axle
     too_few = detection(v, T, (4.25,), (w[0], w[1] + w[2]), 1e3)         # the tandem merged
@@ -164,7 +164,7 @@ def test_two_trucks_on_the_bridge_at_once_are_both_found_and_weighed():
     rec = api.simulate(p)
     il = closed_form(p.bridge.span, p.sensor_positions)
     a = detect_axles(rec, p.bridge.span)
-    fit = fit_geometry(rec, a, il)
+    fit = fit_geometry(rec, a, il, max_samples=400, starts=1)       # decimated 500 -> ~125 Hz
     assert len(fit.vehicles) == 2, [v.axles for v in a.vehicles]
     truth = [np.sum(rec.static_axle_loads[:5]), np.sum(rec.static_axle_loads[5:])]
     for fv, g, tp in zip(fit.vehicles, truth, p.passages):

@@ -53,9 +53,13 @@ The axle count of each vehicle is chosen among ``K - 1, K, K + 1`` around the de
 Bayesian information criterion on the weighted residual (Schwarz 1978), with the noise level
 unknown (the bridge's vibration and the dynamic loads raise the residual above the white noise):
 
-    BIC = m ln(E / m) + q ln(m),
+    BIC = m ln(E / m) + c q ln(m),
 
-``m`` the weighted residuals (samples x gauges), ``q`` the unknowns of the event.  ``K + 1``
+``m`` the weighted residuals (samples x gauges), ``q`` the unknowns of the event and ``c`` the
+``criterion_penalty`` (default 3, not Schwarz's 1: the residual of a rough road's crossing is
+correlated beyond what the AR(2) whitening removes, so fewer independent residuals than ``m``;
+measured with c = 1, ``scripts/weigh_accuracy.py`` with axle detectors: a third axle of 20 kN
+in a two-axle truck at 30 m/s on ISO-A, and other spurious axles on ISO-A/B).  ``K + 1``
 splits the heaviest axle into two ``split_spacing`` apart and, separately, puts a light axle in
 the middle of the largest gap; ``K - 1`` merges the closest pair.
 
@@ -572,11 +576,11 @@ def _residual(sol, ev):
     return np.asarray(sol["res"](sol["x"], sol["p"]), dtype=float).reshape(ev.t_rel.size - 2, k, order="F")[:ev.n - 2]
 
 
-def _bic(sol, ev) -> float:
+def _bic(sol, ev, penalty: float = 1.0) -> float:
     m = (ev.n - 2) * ev.z.shape[1]
     e = max(sol["f"] * ev.scale, 1e-300)
     q = int(np.sum(sol["ubx"] > sol["lbx"]))            # free unknowns (AR fixed at 0 without whitening)
-    return float(m * math.log(e / m) + q * math.log(m))
+    return float(m * math.log(e / m) + penalty * q * math.log(m))
 
 
 def fit_geometry(record, detection, influence_lines, settings: GeometrySettings | None = None,
@@ -625,7 +629,7 @@ def fit_geometry(record, detection, influence_lines, settings: GeometrySettings 
     sol = _solve(current, ev, settings, extra_starts=False)
     runs = sol["runs"]
     current = _unpack(sol["x"], sol["counts"], ev, settings.acceleration)
-    best_bic = _bic(sol, ev) if sol["report"].success else math.inf
+    best_bic = _bic(sol, ev, settings.criterion_penalty) if sol["report"].success else math.inf
     criteria = [{q.K: best_bic} for q in current]
     if settings.count_candidates:
         for vi in range(len(current)):
@@ -642,7 +646,7 @@ def fit_geometry(record, detection, influence_lines, settings: GeometrySettings 
                         trial[vi] = var
                         s2 = _solve(trial, ev, settings, extra_starts=False)
                         runs += s2["runs"]
-                        b = _bic(s2, ev) if s2["report"].success else math.inf
+                        b = _bic(s2, ev, settings.criterion_penalty) if s2["report"].success else math.inf
                         tried[K] = min(tried.get(K, math.inf), b)
                         if b < best_bic or not sol["report"].success and s2["report"].success:
                             best_bic, sol, improved = b, s2, True
