@@ -89,18 +89,23 @@ from bwim.trust import AXLE_WEIGHT_RANGE_N, ResultWarning
 __all__ = ["CODES", "FittedVehicle", "GeometryFit", "fit_geometry", "build_solver", "hinge_lines"]
 
 # ====================================================================== trust thresholds
-MAX_FIT_RESIDUAL = 25.0
-"""Weighted RMS residual of a vehicle [noise sigmas] above which its fit is flagged, when its
-relative residual also exceeds :data:`MAX_RELATIVE_RESIDUAL` (a noise-free record has a tiny
-sigma, so the bridge's vibration alone is hundreds of sigmas there).  Measured: see the module
-report (``scripts/weigh_accuracy.py``)."""
+MAX_FIT_RESIDUAL = 50.0
+"""Weighted RMS residual of a vehicle [noise sigmas] above which its fit is flagged
+``fit_residual``, when its relative residual also exceeds :data:`MAX_RELATIVE_RESIDUAL` (a
+noise-free record has a tiny sigma, so the bridge's vibration alone is thousands of sigmas there;
+a very noisy one has a large relative residual of pure noise).  Measured
+(``scripts/geometry_trust.py``): clean bundled records with noise 1.5-20 sigma (``speed_30ms``),
+noise-free ones 288-4877 sigma; a gauge with its sign flipped 46000 sigma."""
 
-MAX_RELATIVE_RESIDUAL = 0.25
+MAX_RELATIVE_RESIDUAL = 0.4
 """||Z - Z_fit|| / ||Z|| over a vehicle's samples above which (with :data:`MAX_FIT_RESIDUAL`) its
-fit is flagged."""
+fit is flagged; Method I's limit (:data:`bwim.trust.MAX_RELATIVE_RESIDUAL`).  Measured: clean
+bundled records 0.011-0.225 (``rough_road_iso_c``), a gauge with its sign flipped 1.17."""
 
 MAX_WEIGHT_CORRELATION = 0.99
-"""|correlation| of two axle weights of a vehicle above which its axles count as not separable."""
+"""|correlation| of two axle weights of a vehicle above which its axles count as not separable.
+Measured: clean bundled records 0.63-0.98 (``static_3axle``'s tandem at the quarter points
+alone, 0.979)."""
 
 MIN_AXLE_WEIGHT_N = AXLE_WEIGHT_RANGE_N[0]
 """An axle weight below this (1 kN, :data:`bwim.trust.AXLE_WEIGHT_RANGE_N`: no road vehicle's axle)
