@@ -142,6 +142,7 @@ def _check_maxsize(name, maxsize) -> None:
 
 def _load_package_caches() -> None:
     """Import the modules that own caches, so :func:`info` and :func:`clear` see them all."""
+    import bwim.estimators.geometry  # noqa: F401
     import bwim.estimators.mhe  # noqa: F401
     import bwim.estimators.static  # noqa: F401
     import bwim.influence  # noqa: F401
