@@ -588,6 +588,15 @@ def _bic(sol, ev, penalty: float = 1.0) -> float:
     return float(m * math.log(e / m) + penalty * q * math.log(m))
 
 
+def _plausible(sol, vi, ev, settings) -> bool:
+    """Vehicle ``vi`` of a candidate solution has no axle lighter than ``min_axle_fraction`` of its
+    gross (nor below :data:`MIN_AXLE_WEIGHT_N`) and no spacing at its lower bound: a spurious axle
+    fitted to the dynamics."""
+    q = _unpack(sol["x"], sol["counts"], ev, settings.acceleration)[vi]
+    floor = max(MIN_AXLE_WEIGHT_N, settings.min_axle_fraction * float(np.sum(q.w)))
+    return bool(np.all(q.w >= floor) and np.all(q.d > settings.min_spacing * (1 + 1e-6)))
+
+
 def fit_geometry(record, detection, influence_lines, settings: GeometrySettings | None = None,
                  **options) -> GeometryFit:
     """Fit every vehicle of one event: entry time, speed, spacings and axle weights (module
@@ -638,20 +647,23 @@ def fit_geometry(record, detection, influence_lines, settings: GeometrySettings 
     criteria = [{q.K: best_bic} for q in current]
     if settings.count_candidates:
         for vi in range(len(current)):
-            # greedy: K - 1 and K + 1 of the current count, again from an accepted one
+            # greedy: K - 1 and K + 1 of the current count, again from an accepted one; at most
+            # one axle more than the detection's, and a candidate with an implausible axle loses
             tried = {current[vi].K: best_bic}
+            most = detection.vehicles[vi].axles + 1
             improved = True
             while improved:
                 improved = False
                 for K, variants in _candidates(current[vi], settings).items():
-                    if K in tried:
+                    if K in tried or K > most:
                         continue
                     for var in variants:
                         trial = list(current)
                         trial[vi] = var
                         s2 = _solve(trial, ev, settings, extra_starts=False)
                         runs += s2["runs"]
-                        b = _bic(s2, ev, settings.criterion_penalty) if s2["report"].success else math.inf
+                        b = (_bic(s2, ev, settings.criterion_penalty)
+                             if s2["report"].success and _plausible(s2, vi, ev, settings) else math.inf)
                         tried[K] = min(tried.get(K, math.inf), b)
                         if b < best_bic or not sol["report"].success and s2["report"].success:
                             best_bic, sol, improved = b, s2, True

@@ -527,6 +527,8 @@ class GeometrySettings:
         default 0.02.
     count_candidates : try K - 1 and K + 1 axles per vehicle, chosen by BIC (default true).
     criterion_penalty : c of BIC = m ln(E/m) + c q ln(m) (default 3; 1 is Schwarz's).
+    min_axle_fraction : a count candidate with an axle lighter than this fraction of the vehicle's
+        gross, or a spacing at min_spacing, is not chosen (default 0.05).
     max_axles : largest count tried (default 9); split_spacing : the gap of a split axle [m]
         (default 1.3, a tandem's).
     max_samples : the event is decimated to at most this many samples (default 800);
@@ -552,6 +554,7 @@ class GeometrySettings:
     start_speed_step: float = _setting(0.02)
     count_candidates: bool = _setting(True)
     criterion_penalty: float = _setting(3.0)
+    min_axle_fraction: float = _setting(0.05)
     max_axles: int = _setting(9)
     split_spacing: float = _setting(1.3, "m")
     max_samples: int = _setting(800)
@@ -565,7 +568,8 @@ class GeometrySettings:
         _set(self, "acceleration", check_bool("acceleration", self.acceleration))
         _set(self, "count_candidates", check_bool("count_candidates", self.count_candidates))
         for name in ("max_acceleration", "min_spacing", "max_spacing", "weight_cap", "min_speed", "max_speed",
-                     "speed_range", "entry_range", "start_speed_step", "split_spacing", "criterion_penalty"):
+                     "speed_range", "entry_range", "start_speed_step", "split_spacing", "criterion_penalty",
+                     "min_axle_fraction"):
             _set(self, name, check_positive(f"geometry.{name}", getattr(self, name)))
         for lo, hi in (("min_spacing", "max_spacing"), ("min_speed", "max_speed")):
             if not getattr(self, hi) > getattr(self, lo):
