@@ -726,7 +726,8 @@ def _report(sol, vehicles, criteria, ev, record, settings):
         iw = slice(size - K, size)
         cw = cv[iw, iw]
         dw = np.sqrt(np.clip(np.diag(cw), 1e-300, None))
-        corr = cw / np.outer(dw, dw)
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):   # a singular group: cond 1
+            corr = cw / np.outer(dw, dw)
         cond = float(np.max(np.abs(corr - np.diag(np.diag(corr))))) if K > 1 else 0.0
         if not np.isfinite(cond):
             cond = 1.0
