@@ -269,3 +269,66 @@ def test_a_clean_bundled_problem_gives_no_warnings_with_lfm():
     est = bwim.identify(problem, bwim.simulate(problem), method="lfm")
     assert est.warnings == () and not est.details["lfm_fit_fallback"]
     assert est.details["lfm_hyperparameter_se"] is not None
+
+
+COUPLED = KN.CoupledPrior(("resonant", "matern32"), ((3.0, 0.1), (0.04,)),
+                          (((2500.0, 0.0), (-1500.0, 900.0)), ((700.0, 0.0), (300.0, -400.0))),
+                          ((600.0, 900.0), (200.0, 350.0)))
+
+
+def _dense_coupled_covariance(prior, st, h):
+    """Cov of the dynamic loads at the active cells from the cross-kernel k_ab(tau) (matrix exponential)."""
+    cells = np.argwhere(st.active)
+    j, ax = cells[:, 0], cells[:, 1]
+    kv = prior.covariance(np.arange(st.n_stages) * h)                      # (N, a, a): Cov(d_a(t + tau), d_b(t))
+    lag = j[:, None] - j[None, :]
+    fwd = kv[np.abs(lag), ax[:, None], ax[None, :]]
+    back = kv[np.abs(lag), ax[None, :], ax[:, None]]
+    return np.where(lag >= 0, fwd, back), ax
+
+
+def test_coupled_prior_smoother_equals_the_dense_posterior_of_its_cross_kernel(small):
+    _, rec, h, model, st = small
+    am = augmented_model(st, h, COUPLED, NOISE, SW, model.moment_scale, 2e4)
+    z = rec.measured_moments
+    f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, z / am.moment_unit, am.x0, am.P0)
+    xs, Ps = KS.smoother(am.A, am.C, f)
+    loads = np.einsum("jan,jn->ja", am.load_rows, xs)[st.active] * am.load_scale
+    var = np.einsum("jan,jnm,jam->ja", am.load_rows, Ps, am.load_rows)[st.active] * am.load_scale**2
+    Cd, ax = _dense_coupled_covariance(COUPLED, st, h)
+    assert np.abs(Cd - Cd.T).max() <= 1e-9 * np.abs(Cd).max()
+    assert abs(Cd[ax == 0][:, ax == 1]).max() > 0.1 * np.abs(Cd).max()      # the axles really are coupled
+    Phi = D.stacked_system(st)
+    B = (ax[:, None] == np.arange(2)[None, :]).astype(float)
+    C = SW**2 * B @ B.T + Cd
+    S = Phi @ C @ Phi.T + np.diag(np.tile(NOISE**2, st.n_stages))
+    cho = scipy.linalg.cho_factor(S)
+    zz = z.reshape(-1)
+    mean = C @ Phi.T @ scipy.linalg.cho_solve(cho, zz)
+    cov = C - C @ Phi.T @ scipy.linalg.cho_solve(cho, Phi @ C)
+    ll = -0.5 * (zz @ scipy.linalg.cho_solve(cho, zz) + 2 * np.log(np.diag(cho[0])).sum() + zz.size * np.log(2 * np.pi))
+    assert np.abs(loads - mean).max() <= 1e-8 * np.abs(mean).max()
+    assert np.abs(np.sqrt(var) - np.sqrt(np.diag(cov))).max() <= 1e-8 * np.sqrt(np.diag(cov)).max()
+    assert abs(log_likelihood_physical(f.loglik, am, z.size) - ll) <= 1e-8 * abs(ll)
+
+
+def test_coupled_likelihood_graph_equals_the_filter_and_its_gradient_finite_differences(small):
+    _, rec, h, model, st = small
+    g, L0 = model.moment_scale, 2e4
+    am = augmented_model(st, h, COUPLED, NOISE, SW, g, L0)
+    z = rec.measured_moments / am.moment_unit
+    f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, z, am.x0, am.P0)
+    structure = LK.LFMStructure(("resonant", "matern32"), 2, 3, False, True)
+    graph = LK.likelihood_graph(structure, st.n_states, st.n_stages, h, 4, True)
+    p = graph.pack(np.column_stack(st.F_blocks), st.Q / g, st.G, st.D / g, z, SW / L0)
+    values = [3.0, 0.1, 2500 / L0, -1500 / L0, 900 / L0, 600 / L0, 900 / L0,
+              0.04, 700 / L0, 300 / L0, -400 / L0, 200 / L0, 350 / L0] + list(NOISE / (g * L0))
+    sg = np.asarray(structure.signed())
+    assert structure.n_theta == len(values) and sg.sum() == 4
+    theta = np.where(sg, values, np.log(np.abs(values)))
+    assert abs(float(graph.loglik(theta, p)) - f.loglik) <= 1e-9 * abs(f.loglik)
+    grad = np.asarray(graph.gradient(theta, p)).ravel()
+    e = 1e-5
+    fd = np.array([(float(graph.loglik(theta + d, p)) - float(graph.loglik(theta - d, p))) / (2 * e)
+                   for d in np.eye(theta.size) * e])
+    assert np.abs(grad - fd).max() <= 1e-6 * np.abs(grad).max()

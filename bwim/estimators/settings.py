@@ -383,7 +383,7 @@ class MHESettings(MethodTwoSettings):
 
 # ====================================================================== Method II, latent force model
 LFM_COMPONENTS = ("resonant", "matern32", "matern52")
-LFM_SHARINGS = ("shared", "per-axle")
+LFM_SHARINGS = ("shared", "per-axle", "coupled")
 
 
 def _check_pairs(name: str, value, count: int | None = None):
@@ -482,7 +482,8 @@ class LFMSettings:
         _set(self, "weight_prior_std", check_positive("identification.lfm_weight_prior_std", self.weight_prior_std))
         if self.hyperparameters is not None:
             v = check_finite_array("identification.lfm_hyperparameters", self.hyperparameters)
-            if v.ndim != 1 or np.any(v <= 0):
+            # a coupled prior's gains are signed (the estimator checks its positive ones)
+            if v.ndim != 1 or (np.any(v <= 0) and self.sharing != "coupled"):
                 raise ValueError(f"identification.lfm_hyperparameters must be a list of positive numbers, "
                                  f"got {shown(self.hyperparameters)}")
             _set(self, "hyperparameters", tuple(float(x) for x in v))

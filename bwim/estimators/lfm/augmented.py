@@ -30,7 +30,7 @@ import math
 
 import numpy as np
 
-from bwim.estimators.lfm.kernels import LoadPrior
+from bwim.estimators.lfm.kernels import CoupledPrior, LoadPrior
 from bwim.model.statespace import Stages
 
 
@@ -93,19 +93,29 @@ def augmented_model(stages: Stages, h: float, priors, noise_std, weight_prior_st
     ----------
     stages : the bridge's stages over the record (:func:`bwim.model.statespace.record_stages`).
     h : sample interval [s].
-    priors : one :class:`~bwim.estimators.lfm.kernels.LoadPrior` an axle (sigma in N).
+    priors : one :class:`~bwim.estimators.lfm.kernels.LoadPrior` an axle (sigma in N), or one
+        :class:`~bwim.estimators.lfm.kernels.CoupledPrior` of all axles (gains in N).
     noise_std : (k,) each sensor's noise standard deviation [N m].
     weight_prior_std : s_w [N], the static weights' prior standard deviation (diffuse).
     moment_scale : g [m].  load_scale : L0 [N].
     """
     N, a, k, nb = stages.n_stages, stages.n_axles, stages.n_outputs, stages.n_states
-    if len(priors) != a:
-        raise ValueError(f"augmented_model: one load prior an axle ({a}), got {len(priors)}")
     L0, g = float(load_scale), float(moment_scale)
-    scaled = [LoadPrior(p.kinds, tuple(tuple(v / L0 if name == "sigma_n" else v for v, name in
-                                             zip(par, _names(kind))) for kind, par in zip(p.kinds, p.params)))
-              for p in priors]
-    Hl = load_map(scaled)
+    coupled = isinstance(priors, CoupledPrior)
+    if (priors.n_axles if coupled else len(priors)) != a:
+        raise ValueError(f"augmented_model: one load prior an axle ({a}), got "
+                         f"{priors.n_axles if coupled else len(priors)}")
+    if coupled:
+        scaled = priors.scaled(L0)
+        Hd = scaled.load_map()
+        Hl = np.zeros((a, a + Hd.shape[1]))
+        Hl[:, :a] = np.eye(a)
+        Hl[:, a:] = Hd
+    else:
+        scaled = [LoadPrior(p.kinds, tuple(tuple(v / L0 if name == "sigma_n" else v for v, name in
+                                                 zip(par, _names(kind))) for kind, par in zip(p.kinds, p.params)))
+                  for p in priors]
+        Hl = load_map(scaled)
     n_l = Hl.shape[1]
     n = nb + n_l
     Al = np.eye(n_l)
@@ -113,7 +123,7 @@ def augmented_model(stages: Stages, h: float, priors, noise_std, weight_prior_st
     Pl = np.zeros((n_l, n_l))
     Pl[:a, :a] = (weight_prior_std / L0) ** 2 * np.eye(a)
     i0 = a
-    for p in scaled:
+    for p in ([scaled] if coupled else scaled):
         Ad, Qd, Pinf, _ = p.discrete(h)
         m = p.n_states
         Al[i0:i0 + m, i0:i0 + m] = Ad

@@ -29,10 +29,11 @@ import numpy as np
 from bwim.estimate import Estimate, SolverReport
 from bwim.estimators.lfm import smoother as KS
 from bwim.estimators.lfm.augmented import augmented_model, log_likelihood_physical
-from bwim.estimators.lfm.kernels import PARAMETERS, LoadPrior, drift_norm_bound, squarings_for
+from bwim.estimators.lfm.kernels import PARAMETERS, CoupledPrior, LoadPrior, drift_norm_bound, squarings_for
 from bwim.estimators.lfm.likelihood import LFMStructure, fit, likelihood_graph
 from bwim.estimators.method_two import record_model
 from bwim.estimators.settings import LFMSettings, resolve
+from bwim.validation import shown
 from bwim.model.statespace import loads_at_samples
 from bwim.threads import single_threaded
 
@@ -51,6 +52,8 @@ def constant_fit(model, stages, z):
 
 def parameter_bounds(settings: LFMSettings, structure: LFMStructure, z_std, L0, unit):
     """(lower, upper, starts) of theta (logs, internal units); starts spread the frequencies."""
+    if structure.coupled:
+        return _coupled_bounds(settings, structure, z_std, unit)
     lo, hi, mid = [], [], []
     res_bounds = list(settings.resonant_bounds)
     per_group_lo, per_group_hi = [], []
@@ -74,6 +77,32 @@ def parameter_bounds(settings: LFMSettings, structure: LFMStructure, z_std, L0, 
     return lo, hi
 
 
+def _coupled_bounds(settings: LFMSettings, structure: LFMStructure, z_std, unit):
+    """(lower, upper) of a coupled structure's theta: the logs' bounds as for the shared prior
+    (axle 1's gain and every axle's own sigma under ``sigma_bounds``), the signed gains within
+    +-``sigma_bounds[1]`` (of the load scale), not logs."""
+    lo, hi = [], []
+    res_bounds = list(settings.resonant_bounds)
+    r = 0
+    slo, shi = np.log(settings.sigma_bounds)
+    for kind in structure.kinds:
+        if kind == "resonant":
+            fb = res_bounds[r]
+            r += 1
+            lo += [math.log(fb[0]), math.log(settings.damping_bounds[0])]
+            hi += [math.log(fb[1]), math.log(settings.damping_bounds[1])]
+        else:
+            lo.append(math.log(settings.length_bounds[0]))
+            hi.append(math.log(settings.length_bounds[1]))
+        m = 2 if kind != "matern52" else 3
+        a = structure.n_axles
+        lo += [slo] + [-settings.sigma_bounds[1]] * (m * (a - 1)) + [slo] * a
+        hi += [shi] + [settings.sigma_bounds[1]] * (m * (a - 1)) + [shi] * a
+    nlo = np.log(np.maximum(settings.noise_bounds[0] * z_std / unit, 1e-12))
+    nhi = np.log(np.maximum(settings.noise_bounds[1] * z_std / unit, 2e-12))
+    return np.concatenate([lo, nlo]), np.concatenate([hi, nhi])
+
+
 def _starts(structure, lo, hi, noise_guess, count):
     """Start points: frequencies and length scales at 1/2, then 0.85, 0.15, 0.3, 0.7 of their
     log range, damping 0.1, sigma 5 % of the load scale, the noise at its first guess.  The
@@ -81,6 +110,7 @@ def _starts(structure, lo, hi, noise_guess, count):
     has a local maximum near 1.9 Hz that the starts at 1/2 and 1/4 (1.7 and 0.9 Hz) both reach,
     18-90 nats below the 5 Hz one a start at 0.85 (4.1 Hz) finds."""
     names = [n.split(" ")[-1] for n in structure.names()]
+    signed = structure.signed()
     starts = []
     for s in range(count):
         frac = (0.5, 0.85, 0.15, 0.3, 0.7)[s % 5]
@@ -90,7 +120,9 @@ def _starts(structure, lo, hi, noise_guess, count):
                 th[i] = lo[i] + frac * (hi[i] - lo[i])
             elif nm == "damping":
                 th[i] = math.log(0.1)
-            elif nm == "sigma_n":
+            elif signed[i]:
+                th[i] = 0.0          # a coupled prior's other axles start uncoupled
+            elif nm in ("sigma_n", "gain_n"):
                 th[i] = math.log(0.05)
         th[-structure.n_sensors:] = np.log(noise_guess)
         starts.append(np.clip(th, lo, hi))
@@ -98,7 +130,13 @@ def _starts(structure, lo, hi, noise_guess, count):
 
 
 def priors_from_values(structure: LFMStructure, values, L0: float, unit: float):
-    """(per-axle LoadPrior with sigma in N, noise std [N m]) from theta's exp values (internal)."""
+    """(per-axle LoadPrior with sigma in N, or one CoupledPrior with gains in N; noise std [N m])
+    from theta's values (internal)."""
+    if structure.coupled:
+        dyn, gains, resid, noise = structure.split_coupled(list(values))
+        prior = CoupledPrior(structure.kinds, dyn, tuple(tuple(tuple(v * L0 for v in gi) for gi in g) for g in gains),
+                             tuple(tuple(v * L0 for v in r) for r in resid))
+        return prior, np.asarray(noise, float) * unit
     axle_params, noise = structure.split(list(values))
     priors = []
     for comps in axle_params:
@@ -111,7 +149,10 @@ def priors_from_values(structure: LFMStructure, values, L0: float, unit: float):
 def graph_for(structure: LFMStructure, stages, h: float, hi):
     """The likelihood graph of ``stages`` (cached), its Taylor exponential's squarings set by the
     upper bounds ``hi`` (logs) so that every admissible hyperparameter is discretised exactly."""
-    upper = structure.split(list(np.exp(hi)))[0][0]
+    if structure.coupled:
+        upper = [(*d, 1.0) for d in structure.split_coupled(list(np.exp(hi)))[0]]
+    else:
+        upper = structure.split(list(np.exp(hi)))[0][0]
     bound = max(drift_norm_bound(kd, par) for kd, par in zip(structure.kinds, upper))
     return likelihood_graph(structure, stages.n_states, stages.n_stages, h, squarings_for(2 * bound * h),
                             stages.F_blocks is not None)
@@ -149,7 +190,8 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         L0 = float(np.abs(z).max() / g / stages.n_axles) or 1.0
     unit = g * L0
     k = stages.n_outputs
-    structure = LFMStructure(tuple(settings.components), stages.n_axles, k, settings.sharing == "shared")
+    structure = LFMStructure(tuple(settings.components), stages.n_axles, k, settings.sharing == "shared",
+                             settings.sharing == "coupled")
     z_std = np.maximum(z.std(axis=0), 1e-300)
     lo, hi = parameter_bounds(settings, structure, z_std, L0, unit)
     noise_guess = np.clip(0.5 * res_std / unit, np.exp(lo[-k:]), np.exp(hi[-k:]))
@@ -162,8 +204,13 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         if v.size != structure.n_theta:
             raise ValueError(f"identification.lfm_hyperparameters: {structure.n_theta} values needed "
                              f"({', '.join(names)}), got {v.size}")
-        scale = np.array([1.0 / L0 if n.endswith("sigma_n") else 1.0 for n in names[:-k]] + [1.0 / unit] * k)
-        theta = np.log(v * scale)
+        scale = np.array([1.0 / L0 if n.endswith(("sigma_n", "gain_n")) else 1.0 for n in names[:-k]]
+                         + [1.0 / unit] * k)
+        signed = np.asarray(structure.signed())
+        if np.any((v <= 0) & ~signed):
+            raise ValueError(f"identification.lfm_hyperparameters: {', '.join(n for n, x, sg in zip(names, v, signed) if x <= 0 and not sg)} "
+                             f"must be positive, got {shown(v.tolist())}")
+        theta = np.where(signed, v * scale, np.log(np.where(signed, 1.0, v * scale)))
         rule = "given"
         ll_int = None
     else:
@@ -180,7 +227,7 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         ll_int = result.loglik
         rule = "maximum likelihood"
     fit_time = time.perf_counter() - t_fit
-    values = np.exp(theta)
+    values = structure.values(np.asarray(theta, float))
     priors, noise_std = priors_from_values(structure, values, L0, unit)
     am = augmented_model(stages, h, priors, noise_std, settings.weight_prior_std, g, L0)
     t_smooth = time.perf_counter()
@@ -202,7 +249,8 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         "axle_weights_covariance_N2": wcov.tolist(),
         "lfm_hyperparameter_names": names,
         "lfm_hyperparameters": phys.tolist(),
-        "lfm_hyperparameter_se": (None if cov is None else (phys * np.sqrt(np.diag(cov))).tolist()),
+        "lfm_hyperparameter_se": (None if cov is None else (np.where(structure.signed(), physical_values(
+            names, np.ones_like(phys), L0, unit), phys) * np.sqrt(np.diag(cov))).tolist()),
         "lfm_hyperparameters_at_bound": [n for n, b in zip(names, at_bound) if b],
         "lfm_hyperparameter_bound_sides": [("lower" if th - a < b - th else "upper")
                                            for th, a, b, hit in zip(theta, lo, hi, at_bound) if hit],
@@ -232,7 +280,7 @@ def physical_values(names, values, L0, unit) -> np.ndarray:
     """The hyperparameters in physical units (sigma [N], noise [N m]) from the internal ones."""
     out = np.asarray(values, float).copy()
     for i, n in enumerate(names):
-        if n.endswith("sigma_n"):
+        if n.endswith(("sigma_n", "gain_n")):
             out[i] *= L0
         elif n.endswith("noise_std_Nm"):
             out[i] *= unit

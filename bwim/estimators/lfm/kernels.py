@@ -223,3 +223,179 @@ def _blkdiag(blocks):
         out[i:i + m, i:i + m] = b
         i += m
     return out
+
+
+def drift_scale(kind: str, params):
+    """The frequency w [rad/s] (resonant) or lambda [1/s] (Matern) that scales a component's drift."""
+    if kind == "resonant":
+        return 2 * math.pi * params[0]
+    return (math.sqrt(3.0) if kind == "matern32" else math.sqrt(5.0)) / params[0]
+
+
+def commuting_gain(F, scale, coeffs):
+    """T = sum_p c_p (F / scale)^p, p = 0..m-1: a matrix that commutes with F (and so with exp(F h)).
+
+    The load ``H T s`` of a component's state s is then ``sum_p c_p H (F/scale)^p s``: for a
+    resonant mode ``c_0 u + c_1 u'/w`` (an in-phase and a quadrature gain: a phase shift at the
+    mode's frequency), and ``T s`` is again a state of the same dynamics, with covariance ``T P T^T``
+    (Alvarez et al. 2009's sharing of latent forces by several outputs, with the outputs' filters
+    restricted to the commutant of F so that they need no states of their own)."""
+    m = F.shape[0]
+    Fn = F * (1.0 / scale)
+    if isinstance(F, np.ndarray):
+        eye = np.eye(m)
+    else:
+        import casadi as ca
+
+        eye = ca.DM.eye(m)
+    T = coeffs[0] * eye
+    Pw = eye
+    for c in coeffs[1:]:
+        Pw = _matmul(Pw, Fn)
+        T = T + c * Pw
+    return T
+
+
+def coupled_blocks(kinds, dynamics, gains, residual, h: float, squarings: int | None = None):
+    """(Ad, Qd, P_inf) of every axle's dynamic states under a coupled prior (:class:`CoupledPrior`),
+    NumPy or CasADi (the likelihood graph differentiates the same formulas).
+
+    The states are axle-major (axle i: its copy of every component).  Component c has one set of
+    dynamics; axle i's copy is ``s_ic = T_ic s_c + r_ic`` with ``s_c`` the shared latent force of
+    unit standard deviation, ``T_ic`` = :func:`commuting_gain` of axle i's coefficients and ``r_ic``
+    axle i's own part (standard deviation ``residual[c][i]``).  Both evolve by ``exp(F_c h)``, so
+
+        Cov(s_ic, s_jc) = T_ic X_c T_jc^T + delta_ij r_ic^2 X_c,   X_c = Qd_c (noise) or P_c (stationary)
+
+    with ``Qd_c``, ``P_c`` the component's at unit sigma; different components are independent.
+    Returns ``Ad`` (m, m) block diagonal over the components (the same for every axle), and ``Qd``,
+    ``P_inf`` (a m, a m).
+    """
+    a = len(gains[0])
+    unit = []
+    for kind, dyn in zip(kinds, dynamics):
+        F, Lq, P = component(kind, (*dyn, 1.0))
+        Ad, Qd = van_loan(F, Lq, h, squarings)
+        unit.append((F, Ad, Qd, P, drift_scale(kind, dyn)))
+    sizes = [state_size(k) for k in kinds]
+    Ts = [[commuting_gain(u[0], u[4], gains[c][i]) for i in range(a)] for c, u in enumerate(unit)]
+
+    def full(which):
+        rows = []
+        for i in range(a):
+            row = []
+            for j in range(a):
+                blocks = []
+                for c, u in enumerate(unit):
+                    X = u[which]
+                    B = _matmul(_matmul(Ts[c][i], X), _transpose(Ts[c][j]))
+                    if i == j:
+                        B = B + (residual[c][i] * residual[c][i]) * X
+                    blocks.append(B)
+                row.append(_diagcat(blocks, sizes))
+            rows.append(row)
+        return _blockcat(rows)
+
+    Ad = _diagcat([u[1] for u in unit], sizes)
+    Qd = full(2)
+    Qd = 0.5 * (Qd + _transpose(Qd))
+    return Ad, Qd, full(3)
+
+
+def _transpose(M):
+    return M.T
+
+
+def _diagcat(blocks, sizes):
+    if all(isinstance(b, np.ndarray) for b in blocks):
+        return _blkdiag(blocks)
+    import casadi as ca
+
+    return ca.diagcat(*blocks)
+
+
+def _blockcat(rows):
+    if all(isinstance(b, np.ndarray) for r in rows for b in r):
+        return np.block(rows)
+    import casadi as ca
+
+    return ca.blockcat(rows)
+
+
+@dataclass(frozen=True)
+class CoupledPrior:
+    """A coupled prior of all axles' dynamic loads: shared latent forces with per-axle gains.
+
+    Each component kind c (:data:`COMPONENT_KINDS`) is a latent force ``s_c`` of unit standard
+    deviation with dynamics ``dynamics[c]`` ((f, zeta) for a resonant mode, (ell,) for a Matern
+    kernel), shared by every axle; axle i's load is ``d_i = sum_c [sum_p g_icp H (F_c/w_c)^p s_c +
+    H r_ic]`` with its gain coefficients ``gains[c][i]`` (one per state of the component: in-phase,
+    quadrature, ... [N]) and its own part ``r_ic`` of the same dynamics with standard deviation
+    ``residual[c][i]`` [N] (:func:`coupled_blocks`).  So the axles' loads are correlated, with a
+    phase between them: a truck's body bounce and pitch load both axles together (in phase and in
+    antiphase), and the rear axle meets the front's road later (a phase at each mode's frequency).
+    """
+
+    kinds: tuple
+    dynamics: tuple
+    gains: tuple
+    residual: tuple
+
+    def __post_init__(self):
+        if not (len(self.kinds) == len(self.dynamics) == len(self.gains) == len(self.residual)):
+            raise ValueError("CoupledPrior: one dynamics, gains and residual entry per component")
+        a = len(self.gains[0])
+        for k, dyn, g, r in zip(self.kinds, self.dynamics, self.gains, self.residual):
+            if k not in COMPONENT_KINDS:
+                raise ValueError(f"identification.lfm_components: unknown component {k!r}")
+            if len(dyn) != len(PARAMETERS[k]) - 1 or not all(math.isfinite(v) and v > 0 for v in dyn):
+                raise ValueError(f"CoupledPrior: component {k!r} dynamics {PARAMETERS[k][:-1]}, positive, got {dyn}")
+            if len(g) != a or len(r) != a or any(len(gi) != state_size(k) for gi in g):
+                raise ValueError(f"CoupledPrior: component {k!r} needs {a} gain rows of {state_size(k)} "
+                                 f"and {a} residuals")
+            if not all(math.isfinite(v) for gi in g for v in gi) or not all(math.isfinite(v) and v >= 0 for v in r):
+                raise ValueError(f"CoupledPrior: component {k!r} gains must be finite, residuals >= 0")
+
+    @property
+    def n_axles(self) -> int:
+        return len(self.gains[0])
+
+    @property
+    def states_per_axle(self) -> int:
+        return sum(state_size(k) for k in self.kinds)
+
+    @property
+    def n_states(self) -> int:
+        return self.n_axles * self.states_per_axle
+
+    def scaled(self, L0: float) -> "CoupledPrior":
+        """The same prior with gains and residuals divided by L0 (internal units)."""
+        return CoupledPrior(self.kinds, self.dynamics,
+                            tuple(tuple(tuple(v / L0 for v in gi) for gi in g) for g in self.gains),
+                            tuple(tuple(v / L0 for v in r) for r in self.residual))
+
+    def load_map(self) -> np.ndarray:
+        """(a, a m): each axle's load from its copy of the components (the sum of their first states)."""
+        a, m = self.n_axles, self.states_per_axle
+        H = np.zeros((a, a * m))
+        for i in range(a):
+            j = i * m
+            for k in self.kinds:
+                H[i, j] = 1.0
+                j += state_size(k)
+        return H
+
+    def discrete(self, h: float):
+        """(Ad (a m, a m), Qd, P_inf, H (a, a m)): the exact discrete model of all axles' loads."""
+        Ad1, Qd, P = coupled_blocks(self.kinds, self.dynamics, self.gains, self.residual, h)
+        return np.kron(np.eye(self.n_axles), Ad1), Qd, P, self.load_map()
+
+    def covariance(self, lags) -> np.ndarray:
+        """k_ij(tau) = Cov(d_i(t + tau), d_j(t)) [N^2] at lags tau >= 0 [s]: (len(lags), a, a)."""
+        import scipy.linalg
+
+        _, _, P = coupled_blocks(self.kinds, self.dynamics, self.gains, self.residual, 1.0)
+        F = np.kron(np.eye(self.n_axles), _blkdiag([component(k, (*d, 1.0))[0]
+                                                     for k, d in zip(self.kinds, self.dynamics)]))
+        H = self.load_map()
+        return np.array([H @ scipy.linalg.expm(F * float(t)) @ P @ H.T for t in np.atleast_1d(lags)])

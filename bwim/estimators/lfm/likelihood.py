@@ -27,7 +27,7 @@ import casadi as ca
 import numpy as np
 
 from bwim.cache import StructureCache
-from bwim.estimators.lfm.kernels import PARAMETERS, component, expm_taylor, state_size
+from bwim.estimators.lfm.kernels import PARAMETERS, component, coupled_blocks, expm_taylor, state_size
 
 
 @dataclass(frozen=True)
@@ -42,14 +42,67 @@ class LFMStructure:
     n_axles: int
     n_sensors: int
     shared: bool = True
+    coupled: bool = False
 
     @property
     def groups(self) -> int:
-        return 1 if self.shared else self.n_axles
+        return 1 if (self.shared or self.coupled) else self.n_axles
 
     @property
     def per_group(self) -> int:
+        if self.coupled:
+            return len(self._coupled_names())
         return sum(len(PARAMETERS[k]) for k in self.kinds)
+
+    def _coupled_names(self) -> list[tuple[str, bool]]:
+        """(name, signed) of the coupled prior's parameters (:class:`~bwim.estimators.lfm.kernels.
+        CoupledPrior`): per component its dynamics, axle 1's in-phase gain (positive: it fixes the
+        latent force's sign and phase), every other axle's gain coefficients (signed), then every
+        axle's own part's sigma."""
+        out = []
+        quad = ("gain_n", "quadrature_gain_n", "quadrature2_gain_n")
+        for c, k in enumerate(self.kinds):
+            out += [(f"coupled: {k} {c + 1} {p}", False) for p in PARAMETERS[k][:-1]]
+            out.append((f"axle 1: {k} {c + 1} gain_n", False))
+            for i in range(1, self.n_axles):
+                out += [(f"axle {i + 1}: {k} {c + 1} {quad[p]}", True) for p in range(state_size(k))]
+            out += [(f"axle {i + 1}: {k} {c + 1} sigma_n", False) for i in range(self.n_axles)]
+        return out
+
+    def signed(self) -> tuple:
+        """Per parameter of theta: True where theta is the value itself (a signed gain), False
+        where it is the log of the value."""
+        if not self.coupled:
+            return (False,) * self.n_theta
+        return tuple(sg for _, sg in self._coupled_names()) + (False,) * self.n_sensors
+
+    def values(self, theta):
+        """The values from theta (exp of the logs, the signed gains as they are; NumPy or CasADi)."""
+        sg = self.signed()
+        if isinstance(theta, np.ndarray):
+            return np.where(sg, theta, np.exp(np.where(sg, 0.0, theta)))
+        return [theta[i] if sg[i] else ca.exp(theta[i]) for i in range(self.n_theta)]
+
+    def split_coupled(self, values):
+        """(dynamics, gains, residual, noise) of a coupled structure from theta's values, in the
+        layout of :class:`~bwim.estimators.lfm.kernels.CoupledPrior`."""
+        dyn, gains, resid = [], [], []
+        i = 0
+        for k in self.kinds:
+            nd = len(PARAMETERS[k]) - 1
+            m = state_size(k)
+            dyn.append(tuple(values[i + r] for r in range(nd)))
+            i += nd
+            g = [tuple([values[i]] + [0.0] * (m - 1))]
+            i += 1
+            for _ in range(1, self.n_axles):
+                g.append(tuple(values[i + r] for r in range(m)))
+                i += m
+            gains.append(tuple(g))
+            resid.append(tuple(values[i + r] for r in range(self.n_axles)))
+            i += self.n_axles
+        noise = [values[i + s] for s in range(self.n_sensors)]
+        return tuple(dyn), tuple(gains), tuple(resid), noise
 
     @property
     def n_theta(self) -> int:
@@ -61,6 +114,9 @@ class LFMStructure:
         return sum(state_size(k) for k in self.kinds)
 
     def names(self) -> list[str]:
+        if self.coupled:
+            return [nm for nm, _ in self._coupled_names()] + [f"sensor {s + 1} noise_std_Nm"
+                                                               for s in range(self.n_sensors)]
         out = []
         for g in range(self.groups):
             who = "all axles" if self.shared else f"axle {g + 1}"
@@ -139,7 +195,8 @@ def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function
     D = ca.SX.sym("D", k, a)
     z = ca.SX.sym("z", k)
     Ad = ca.SX.sym("Adyn", m, a * m)
-    Qd = ca.SX.sym("Qdyn", m, a * m)
+    # coupled: the axles' process noises are correlated, so Qdyn is the whole (a m, a m) block
+    Qd = ca.SX.sym("Qdyn", a * m, a * m) if structure.coupled else ca.SX.sym("Qdyn", m, a * m)
     R = ca.SX.sym("R", k)
     if modal:
         Fb = ca.SX.sym("Fblocks", nb // 2, 4)
@@ -180,7 +237,8 @@ def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function
             j += s
     Al = ca.diagcat(*blocks)
     A = ca.blockcat([[F, ca.mtimes(G, Hl)], [ca.SX.zeros(Hl.shape[1], nb), Al]])
-    Qp = ca.diagcat(ca.SX.zeros(nb, nb), *qblocks)
+    Qp = ca.diagcat(ca.SX.zeros(nb + a, nb + a), Qd) if structure.coupled else \
+        ca.diagcat(ca.SX.zeros(nb, nb), *qblocks)
     xn = ca.mtimes(A, xf)
     M = ca.mtimes(Pf, A.T)
     Pn = ca.vertcat(*[ca.mtimes(A[i, :], M[:, j]) + Qp[i, j] for i, j in tri])
@@ -297,11 +355,17 @@ def build_graph(structure: LFMStructure, n_bridge: int, n_stages: int, h: float,
     D = ca.reshape(parts[3], k, a * N)
     Z = ca.reshape(parts[4], k, N)
     sw = parts[5]
-    vals = [ca.exp(theta[i]) for i in range(structure.n_theta)]
-    axle_params, noise = structure.split(vals)
-    Ads, Qds, Ps = load_blocks(structure, axle_params, h, squarings)
-    Adyn = ca.horzcat(*Ads)
-    Qdyn = ca.horzcat(*Qds)
+    vals = structure.values(theta)
+    if structure.coupled:
+        dyn, gains, resid, noise = structure.split_coupled(vals)
+        Ad1, Qdyn, Pdyn = coupled_blocks(structure.kinds, dyn, gains, resid, h, squarings)
+        Adyn = ca.repmat(Ad1, 1, a)
+        Ps = [Pdyn]
+    else:
+        axle_params, noise = structure.split(vals)
+        Ads, Qds, Ps = load_blocks(structure, axle_params, h, squarings)
+        Adyn = ca.horzcat(*Ads)
+        Qdyn = ca.horzcat(*Qds)
     R = ca.vertcat(*[s * s for s in noise])
     x0 = ca.MX.zeros(nb + a + a * m)
     P0 = ca.diagcat(ca.MX.zeros(nb, nb), sw * sw * ca.MX.eye(a), *Ps)
