@@ -45,7 +45,7 @@ def check_method(method: str, settings, problem) -> None:
                              "is not available in this CasADi build")
         if settings.hyperparameters is not None and problem is not None:
             st = LFMStructure(tuple(settings.components), problem.n_axles, len(problem.sensor_positions),
-                              settings.sharing == "shared")
+                              settings.sharing == "shared", settings.sharing == "coupled")
             if len(settings.hyperparameters) != st.n_theta:
                 raise ValueError(f"identification.lfm_hyperparameters: {st.n_theta} values needed "
                                  f"({', '.join(st.names())}), got {len(settings.hyperparameters)}")
