@@ -420,8 +420,14 @@ class LFMSettings:
     coordinates : as for DP, default "modal".
     components : each axle's dynamic-load prior, TOML ``lfm_components``: a list of "resonant"
         (a damped mode), "matern32", "matern52"; default two resonant modes (body, axle hop).
-    sharing : "shared" (default: one set of hyperparameters for all axles) or "per-axle", TOML
-        ``lfm_sharing``.
+    sharing : "shared" (default: one set of hyperparameters for all axles), "per-axle", or
+        "coupled" (each component a latent force shared by the axles with per-axle in-phase and
+        quadrature gains plus each axle's own part of the same dynamics, so the axles' loads are
+        correlated: :class:`bwim.estimators.lfm.kernels.CoupledPrior`; fitted from the shared
+        prior's maximum), TOML ``lfm_sharing``.  On the ISO-C 10 m/s reference crossing
+        (seeds 1-3) "coupled" with three resonant components, frequency bounds (0.5, 3), (1.5, 6),
+        (6, 40) and damping bounds (0.02, 1) gives 0.353 of the constant baseline's load error
+        against the shared prior's 0.427, at about 4 times the fit's cost; not the default.
     frequency_bounds : [Hz] one (lower, upper) a resonant component, TOML
         ``lfm_frequency_bounds``; default (0.5, 6) for the first, (6, 40) for the second, (0.5, 40)
         beyond.

@@ -8,7 +8,9 @@ Sarkka 2010)::
     P_j[i] = w_i + H_i d_{i,j},      w_i constant (its static weight, a diffuse prior),
     d_{i,j+1} = Ad_i d_{i,j} + e_{i,j},   e ~ N(0, Qd_i)   (:mod:`bwim.estimators.lfm.kernels`)
 
-so the augmented state ``x = [X; w; d_1; ...; d_a]`` evolves as::
+(or, with a coupled prior, :class:`~bwim.estimators.lfm.kernels.CoupledPrior`, the same layout with
+the axles' ``d_i`` correlated: ``Qd`` and ``P_inf`` full over the axles' states), so the augmented
+state ``x = [X; w; d_1; ...; d_a]`` evolves as::
 
     x_{j+1} = A_j x_j + noise,   A_j = [[F, G_j Hl], [0, blkdiag(I_a, Ad_1, ..., Ad_a)]]
     Z_j     = C_j x_j + v_j,     C_j = [Q, D_j Hl],   v_j ~ N(0, diag(sigma_s^2))

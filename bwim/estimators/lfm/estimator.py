@@ -129,6 +129,32 @@ def _starts(structure, lo, hi, noise_guess, count):
     return starts
 
 
+def _coupled_starts(settings, structure, stages, h, Fpart, g, z, unit, L0, z_std, noise_guess, lo, hi):
+    """A coupled fit's start: the uncoupled (shared) prior of the same components fitted first
+    (a smaller, well-conditioned likelihood), its dynamics and noise kept, each component's
+    sigma split between axle 1's gain and the axles' own parts (the other axles' gains 0: the
+    start is the shared prior's loads' covariance).  Falls back to :func:`_starts` if that fit fails."""
+    shared = LFMStructure(structure.kinds, structure.n_axles, structure.n_sensors, True)
+    slo, shi = parameter_bounds(settings, shared, z_std, L0, unit)
+    sgraph = graph_for(shared, stages, h, shi)
+    sp = sgraph.pack(Fpart, stages.Q / g, stages.G, stages.D / g, z / unit, settings.weight_prior_std / L0)
+    first = fit(sgraph, sp, _starts(shared, slo, shi, noise_guess, settings.starts), slo, shi)
+    if not first.success:
+        return _starts(structure, lo, hi, noise_guess, settings.starts)
+    th = list(first.theta)
+    out, i = [], 0
+    a = structure.n_axles
+    for kind in structure.kinds:
+        nd = len(PARAMETERS[kind]) - 1
+        out += th[i:i + nd]
+        ls = th[i + nd]
+        i += nd + 1
+        m = 3 if kind == "matern52" else 2
+        out += [ls - 0.5 * math.log(2.0)] + [0.0] * (m * (a - 1)) + [ls - 0.5 * math.log(2.0)] + [ls] * (a - 1)
+    out += th[i:]
+    return [np.clip(np.asarray(out, float), lo, hi)]
+
+
 def priors_from_values(structure: LFMStructure, values, L0: float, unit: float):
     """(per-axle LoadPrior with sigma in N, or one CoupledPrior with gains in N; noise std [N m])
     from theta's values (internal)."""
@@ -217,7 +243,10 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         graph = graph_for(structure, stages, h, hi)
         Fpart = np.column_stack(stages.F_blocks) if stages.F_blocks is not None else stages.F
         p = graph.pack(Fpart, stages.Q / g, stages.G, stages.D / g, z / unit, settings.weight_prior_std / L0)
-        result = fit(graph, p, _starts(structure, lo, hi, noise_guess, settings.starts), lo, hi)
+        starts = _starts(structure, lo, hi, noise_guess, settings.starts)
+        if structure.coupled:
+            starts = _coupled_starts(settings, structure, stages, h, Fpart, g, z, unit, L0, z_std, noise_guess, lo, hi)
+        result = fit(graph, p, starts, lo, hi)
         statuses, cov, at_bound, iters = result.statuses, result.covariance, result.at_bound, result.iterations
         if result.success:
             theta = result.theta

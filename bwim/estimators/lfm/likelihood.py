@@ -14,7 +14,10 @@ Ipopt over the log-parameters under bounds, limited-memory Hessian, from one sta
 The hyperparameters theta (all logs, internal units of :mod:`bwim.estimators.lfm.augmented`):
 for each group (one shared by every axle, or one an axle) and each component its parameters
 (:data:`bwim.estimators.lfm.kernels.PARAMETERS`; sigma / L0), then each sensor's noise standard
-deviation / (g L0).  Standard errors come from the curvature of the log-likelihood at the
+deviation / (g L0).  A coupled structure (:class:`~bwim.estimators.lfm.kernels.CoupledPrior`)
+has per component its dynamics, axle 1's gain, the other axles' signed gains (not logs:
+:meth:`LFMStructure.signed`) and every axle's own sigma; its process noise is full over the
+axles' states.  Standard errors come from the curvature of the log-likelihood at the
 maximum (the inverse of the Hessian of -log p in theta, by central differences of the exact
 gradient), in log terms; ``se(value) = value * se(log value)``.
 """
