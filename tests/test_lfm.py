@@ -332,3 +332,22 @@ def test_coupled_likelihood_graph_equals_the_filter_and_its_gradient_finite_diff
     fd = np.array([(float(graph.loglik(theta + d, p)) - float(graph.loglik(theta - d, p))) / (2 * e)
                    for d in np.eye(theta.size) * e])
     assert np.abs(grad - fd).max() <= 1e-6 * np.abs(grad).max()
+
+
+def test_coupled_identify_with_signed_gains_is_the_smoother_of_its_prior(small):
+    problem, rec, h, model, st = small
+    # COUPLED's values in the order of LFMStructure.names() (coupled): the other axle's gains signed
+    hyp = [3.0, 0.1, 2500.0, -1500.0, 900.0, 600.0, 900.0, 0.04, 700.0, 300.0, -400.0, 200.0, 350.0] + NOISE.tolist()
+    est = bwim.identify(problem, rec, method="lfm", modes=4, sharing="coupled", components=["resonant", "matern32"],
+                        hyperparameters=hyp)
+    d = est.details
+    assert d["lfm_sharing"] == "coupled" and np.allclose(d["lfm_hyperparameters"], hyp)
+    am = augmented_model(st, h, COUPLED, NOISE, SW, model.moment_scale, d["lfm_load_scale_N"])
+    f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, rec.measured_moments / am.moment_unit, am.x0, am.P0)
+    xs, _ = KS.smoother(am.A, am.C, f, covariances=False)
+    assert np.allclose(est.axle_weights, xs[0, am.weight_index] * am.load_scale, rtol=1e-10)
+    bad = list(hyp)
+    bad[5] = -600.0                              # an own part's sigma: a log parameter, must be positive
+    with pytest.raises(ValueError, match="lfm_hyperparameters: axle 1: resonant 1 sigma_n"):
+        bwim.identify(problem, rec, method="lfm", modes=4, sharing="coupled", components=["resonant", "matern32"],
+                      hyperparameters=bad)

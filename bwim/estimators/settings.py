@@ -427,7 +427,8 @@ class LFMSettings:
         prior's maximum), TOML ``lfm_sharing``.  On the ISO-C 10 m/s reference crossing
         (seeds 1-3) "coupled" with three resonant components, frequency bounds (0.5, 3), (1.5, 6),
         (6, 40) and damping bounds (0.02, 1) gives 0.353 of the constant baseline's load error
-        against the shared prior's 0.427, at about 4 times the fit's cost; not the default.
+        against the shared prior's 0.427 (22 states against 18, 24 hyperparameters against 9;
+        a slower fit); not the default.
     frequency_bounds : [Hz] one (lower, upper) a resonant component, TOML
         ``lfm_frequency_bounds``; default (0.5, 6) for the first, (6, 40) for the second, (0.5, 40)
         beyond.

@@ -251,7 +251,8 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         if result.success:
             theta = result.theta
         else:
-            theta = _starts(structure, lo, hi, noise_guess, 1)[0]
+            # coupled: its start is the shared prior's maximum (a fitted prior), else the bounds' middle
+            theta = starts[0] if structure.coupled else _starts(structure, lo, hi, noise_guess, 1)[0]
             fallback = True
         ll_int = result.loglik
         rule = "maximum likelihood"
