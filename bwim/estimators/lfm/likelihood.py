@@ -383,7 +383,9 @@ def build_graph(structure: LFMStructure, n_bridge: int, n_stages: int, h: float,
             # a long L-BFGS memory (30 pairs in 9-20 parameters): on the reference crossing ~25
             # iterations and ~1.5 likelihoods an iteration, against ~40 and ~5 with the default 6
             "ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_max_history": 30,
-            "ipopt.tol": 1e-5, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 5, "ipopt.max_iter": 100}
+            "ipopt.tol": 1e-5, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 5,
+            # a coupled fit (about twice the parameters) often needs more than 100 iterations
+            "ipopt.max_iter": 200 if structure.coupled else 100}
     solver = ca.nlpsol("lfm_hyperparameters", "ipopt", nlp, opts)
     return LikelihoodGraph(structure, nb, N, modal, loglik, gradient, solver, sum(sizes))
 
