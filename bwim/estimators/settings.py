@@ -425,10 +425,12 @@ class LFMSettings:
         quadrature gains plus each axle's own part of the same dynamics, so the axles' loads are
         correlated: :class:`bwim.estimators.lfm.kernels.CoupledPrior`; fitted from the shared
         prior's maximum), TOML ``lfm_sharing``.  On the ISO-C 10 m/s reference crossing
-        (seeds 1-3) "coupled" with three resonant components, frequency bounds (0.5, 3), (1.5, 6),
-        (6, 40) and damping bounds (0.02, 1) gives 0.353 of the constant baseline's load error
-        against the shared prior's 0.427 (22 states against 18, 24 hyperparameters against 9;
-        a slower fit); not the default.
+        (seeds 1-3; 4-6) "coupled" with three resonant components, frequency bounds (0.5, 3),
+        (1.5, 6), (6, 40) and damping bounds (0.02, 1) gives 0.353; 0.359 of the constant baseline's
+        load error, "shared" with the same components 0.368; 0.366 and the defaults 0.427; 0.407:
+        most of the gain is the split body band, the coupling adds about 0.01 (the axles' coupling
+        there is mostly the rear axle's delayed road, which no finite state captures).  Not the
+        default: 24 hyperparameters against 9 and a slower fit.
     frequency_bounds : [Hz] one (lower, upper) a resonant component, TOML
         ``lfm_frequency_bounds``; default (0.5, 6) for the first, (6, 40) for the second, (0.5, 40)
         beyond.
