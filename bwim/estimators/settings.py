@@ -383,7 +383,7 @@ class MHESettings(MethodTwoSettings):
 
 # ====================================================================== Method II, latent force model
 LFM_COMPONENTS = ("resonant", "matern32", "matern52")
-LFM_SHARINGS = ("shared", "per-axle")
+LFM_SHARINGS = ("shared", "per-axle", "coupled")
 
 
 def _check_pairs(name: str, value, count: int | None = None):
@@ -420,8 +420,17 @@ class LFMSettings:
     coordinates : as for DP, default "modal".
     components : each axle's dynamic-load prior, TOML ``lfm_components``: a list of "resonant"
         (a damped mode), "matern32", "matern52"; default two resonant modes (body, axle hop).
-    sharing : "shared" (default: one set of hyperparameters for all axles) or "per-axle", TOML
-        ``lfm_sharing``.
+    sharing : "shared" (default: one set of hyperparameters for all axles), "per-axle", or
+        "coupled" (each component a latent force shared by the axles with per-axle in-phase and
+        quadrature gains plus each axle's own part of the same dynamics, so the axles' loads are
+        correlated: :class:`bwim.estimators.lfm.kernels.CoupledPrior`; fitted from the shared
+        prior's maximum), TOML ``lfm_sharing``.  On the ISO-C 10 m/s reference crossing
+        (seeds 1-3; 4-6) "coupled" with three resonant components, frequency bounds (0.5, 3),
+        (1.5, 6), (6, 40) and damping bounds (0.02, 1) gives 0.353; 0.359 of the constant baseline's
+        load error, "shared" with the same components 0.368; 0.366 and the defaults 0.427; 0.407:
+        most of the gain is the split body band, the coupling adds about 0.01 (the axles' coupling
+        there is mostly the rear axle's delayed road, which no finite state captures).  Not the
+        default: 24 hyperparameters against 9 and a slower fit.
     frequency_bounds : [Hz] one (lower, upper) a resonant component, TOML
         ``lfm_frequency_bounds``; default (0.5, 6) for the first, (6, 40) for the second, (0.5, 40)
         beyond.
@@ -482,7 +491,8 @@ class LFMSettings:
         _set(self, "weight_prior_std", check_positive("identification.lfm_weight_prior_std", self.weight_prior_std))
         if self.hyperparameters is not None:
             v = check_finite_array("identification.lfm_hyperparameters", self.hyperparameters)
-            if v.ndim != 1 or np.any(v <= 0):
+            # a coupled prior's gains are signed (the estimator checks its positive ones)
+            if v.ndim != 1 or (np.any(v <= 0) and self.sharing != "coupled"):
                 raise ValueError(f"identification.lfm_hyperparameters must be a list of positive numbers, "
                                  f"got {shown(self.hyperparameters)}")
             _set(self, "hyperparameters", tuple(float(x) for x in v))

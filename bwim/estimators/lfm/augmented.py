@@ -8,7 +8,9 @@ Sarkka 2010)::
     P_j[i] = w_i + H_i d_{i,j},      w_i constant (its static weight, a diffuse prior),
     d_{i,j+1} = Ad_i d_{i,j} + e_{i,j},   e ~ N(0, Qd_i)   (:mod:`bwim.estimators.lfm.kernels`)
 
-so the augmented state ``x = [X; w; d_1; ...; d_a]`` evolves as::
+(or, with a coupled prior, :class:`~bwim.estimators.lfm.kernels.CoupledPrior`, the same layout with
+the axles' ``d_i`` correlated: ``Qd`` and ``P_inf`` full over the axles' states), so the augmented
+state ``x = [X; w; d_1; ...; d_a]`` evolves as::
 
     x_{j+1} = A_j x_j + noise,   A_j = [[F, G_j Hl], [0, blkdiag(I_a, Ad_1, ..., Ad_a)]]
     Z_j     = C_j x_j + v_j,     C_j = [Q, D_j Hl],   v_j ~ N(0, diag(sigma_s^2))
@@ -30,7 +32,7 @@ import math
 
 import numpy as np
 
-from bwim.estimators.lfm.kernels import LoadPrior
+from bwim.estimators.lfm.kernels import CoupledPrior, LoadPrior
 from bwim.model.statespace import Stages
 
 
@@ -93,19 +95,29 @@ def augmented_model(stages: Stages, h: float, priors, noise_std, weight_prior_st
     ----------
     stages : the bridge's stages over the record (:func:`bwim.model.statespace.record_stages`).
     h : sample interval [s].
-    priors : one :class:`~bwim.estimators.lfm.kernels.LoadPrior` an axle (sigma in N).
+    priors : one :class:`~bwim.estimators.lfm.kernels.LoadPrior` an axle (sigma in N), or one
+        :class:`~bwim.estimators.lfm.kernels.CoupledPrior` of all axles (gains in N).
     noise_std : (k,) each sensor's noise standard deviation [N m].
     weight_prior_std : s_w [N], the static weights' prior standard deviation (diffuse).
     moment_scale : g [m].  load_scale : L0 [N].
     """
     N, a, k, nb = stages.n_stages, stages.n_axles, stages.n_outputs, stages.n_states
-    if len(priors) != a:
-        raise ValueError(f"augmented_model: one load prior an axle ({a}), got {len(priors)}")
     L0, g = float(load_scale), float(moment_scale)
-    scaled = [LoadPrior(p.kinds, tuple(tuple(v / L0 if name == "sigma_n" else v for v, name in
-                                             zip(par, _names(kind))) for kind, par in zip(p.kinds, p.params)))
-              for p in priors]
-    Hl = load_map(scaled)
+    coupled = isinstance(priors, CoupledPrior)
+    if (priors.n_axles if coupled else len(priors)) != a:
+        raise ValueError(f"augmented_model: one load prior an axle ({a}), got "
+                         f"{priors.n_axles if coupled else len(priors)}")
+    if coupled:
+        scaled = priors.scaled(L0)
+        Hd = scaled.load_map()
+        Hl = np.zeros((a, a + Hd.shape[1]))
+        Hl[:, :a] = np.eye(a)
+        Hl[:, a:] = Hd
+    else:
+        scaled = [LoadPrior(p.kinds, tuple(tuple(v / L0 if name == "sigma_n" else v for v, name in
+                                                 zip(par, _names(kind))) for kind, par in zip(p.kinds, p.params)))
+                  for p in priors]
+        Hl = load_map(scaled)
     n_l = Hl.shape[1]
     n = nb + n_l
     Al = np.eye(n_l)
@@ -113,7 +125,7 @@ def augmented_model(stages: Stages, h: float, priors, noise_std, weight_prior_st
     Pl = np.zeros((n_l, n_l))
     Pl[:a, :a] = (weight_prior_std / L0) ** 2 * np.eye(a)
     i0 = a
-    for p in scaled:
+    for p in ([scaled] if coupled else scaled):
         Ad, Qd, Pinf, _ = p.discrete(h)
         m = p.n_states
         Al[i0:i0 + m, i0:i0 + m] = Ad
