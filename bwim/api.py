@@ -23,6 +23,7 @@ def simulate(problem: Problem, progress=None) -> Record:
     ``progress(done, total)`` is called as the crossing advances, if given.  A traffic problem
     (``[traffic]``) gives the whole record, event by event (:func:`bwim.traffic.simulate_traffic`).
     """
+    problem.require_passages("simulate")
     if problem.traffic_record is not None:
         from bwim.traffic import simulate_traffic
 
@@ -58,6 +59,7 @@ def identify(problem: Problem, record: Record, method: str = "static", settings=
     a bound, <= 0 or implausible, a fit far off, no signal, lambda at an end of its grid, a record
     too sparse; empty when nothing is wrong.
     """
+    problem.require_passages("identify")
     if problem.traffic_record is not None:
         raise ValueError("identify: a [traffic] problem is a record of many vehicles; find its "
                          "events with bwim.find_events and weigh each as its own problem")

@@ -11,6 +11,8 @@ This is the only module that knows the TOML keys.  A problem file has the sectio
 ``[[vehicles]]``    in place of ``[vehicle]``: an event of several vehicles, each with speed,
                     entry_time and a vehicle description (``file`` or inline)
 ``[traffic]``       in place of both: a continuous record of traffic (see below)
+(none of them)      a weighing problem: bridge, sensors and measurement only; the vehicles
+                    are found in a record by :func:`bwim.weigh` (:attr:`Problem.weighing_only`)
 ``[road]``          profile ("smooth", "ISO-A".."ISO-H" or a CSV path), seed
 ``[sensors]``       positions [m from the left support]; optional ``axle_detectors``: those of
                     the positions that serve as axle detectors (:mod:`bwim.axle_detection`)
@@ -345,6 +347,10 @@ class Problem:
     source: Path | None = None
     traffic_record: TrafficSettings | None = None
     axle_detectors: tuple[float, ...] = ()
+    weighing_only: bool = False
+    """True for a problem file without a vehicle table: ``passages`` is ``()`` (the vehicles are
+    found in the record by :func:`bwim.weigh`); simulate and identify refuse it
+    (:meth:`require_passages`)."""
 
     def __post_init__(self):
         pos = check_finite_array("sensors.positions", self.sensor_positions)
@@ -356,6 +362,11 @@ class Problem:
         object.__setattr__(self, "sensor_positions", tuple(float(p) for p in pos))
         object.__setattr__(self, "axle_detectors", _axle_detectors(self.axle_detectors, pos))
         passages = self.passages
+        if self.weighing_only:
+            if passages not in ((), []) or self.traffic_record is not None:
+                raise ValueError("a weighing-only problem has no passages and no [traffic]")
+            object.__setattr__(self, "passages", ())
+            return
         if not isinstance(passages, (tuple, list)) or not passages \
                 or not all(isinstance(p, Passage) for p in passages):
             raise ValueError(f"passages must be a non-empty sequence of Passage, got {shown(passages)}")
@@ -373,14 +384,22 @@ class Problem:
     def crosses(self) -> str:
         """What crosses the bridge, the kind of every passage (:data:`PASSAGE_KINDS`):
         "vehicle" (vehicle models: the crossing can be simulated), "forces" (prescribed moving
-        forces: it can be simulated) or "geometry" (axles only: identification only)."""
-        return self.passages[0].kind
+        forces: it can be simulated) or "geometry" (axles only: identification only); None for a weighing-only problem."""
+        return self.passages[0].kind if self.passages else None
+
+    def require_passages(self, what: str) -> None:
+        """Refuse a weighing-only problem (no vehicle table) for ``what`` in one line."""
+        if self.weighing_only:
+            name = f" {self.source.name}" if self.source is not None else ""
+            raise ValueError(f"{what}: the problem{name} has no vehicle table ([vehicle], [[vehicles]] "
+                             f"or [traffic]): it is a weighing problem; weigh a record with it "
+                             f"(bwim weigh PROBLEM --measurements REC.csv, or bwim.weigh)")
 
     @property
     def static_axle_loads(self) -> np.ndarray | None:
         """N_i [N] of every axle of the event: the vehicles' (Eq. 3.43, or their static solution)
         or the prescribed forces' static values; None for geometry only."""
-        if self.crosses == "geometry":
+        if self.crosses in ("geometry", None):
             return None
         return np.concatenate([p.static_axle_loads for p in self.passages])
 
@@ -474,8 +493,10 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
             raise ValueError("problem: [[forces]] replace the vehicle model of a [vehicle] table; "
                              "give either [[vehicles]] or [[forces]], not both")
         passages = _vehicles(data.pop("vehicles"), source)
-    else:
+    elif "vehicle" in data or "forces" in data:
         passages = (_vehicle_table(_section(data, "vehicle"), data, source),)
+    else:
+        passages = ()                          # a weighing problem: bwim.weigh finds the vehicles
 
     r = _section(data, "road", required=False)
     road = RoadSettings(profile=_take(r, "road", "profile", "smooth"),
@@ -508,7 +529,8 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     _no_leftovers(data, "problem file top level")
     return Problem(bridge=bridge, sensor_positions=sensors, passages=passages, road=road,
                    measurement=measurement, simulation=simulation, identification=identification,
-                   source=source, traffic_record=traffic, axle_detectors=detectors)
+                   source=source, traffic_record=traffic, axle_detectors=detectors,
+                   weighing_only=not passages)
 
 
 def _axle_detectors(value, positions) -> tuple[float, ...]:

@@ -167,6 +167,7 @@ def run(args) -> int:
                                                   getattr(args, "truth", None),
                                                   getattr(args, "influence_lines", None)])
     problem = load_problem(args.problem)
+    problem.require_passages("identify")
     options = estimator_options(args)
     check_flags(args.method, options)
     check_method(args.method, settings_for(args.method, problem, **options), problem)  # before any data

@@ -45,6 +45,7 @@ def run(args) -> int:
 
     out = OutputFolder(args.out, OUTPUTS, inputs=[args.problem])
     problem = load_problem(args.problem)
+    problem.require_passages("simulate")
     if problem.traffic_record is not None:
         return _run_traffic(args, problem, out)
     t0 = time.perf_counter()

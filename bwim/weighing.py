@@ -1,0 +1,500 @@
+"""Weighing traffic: from a record of any length to a log of vehicles (issue 13, item 6).
+
+:func:`weigh` takes a weighing problem (``[bridge]``, ``[sensors]``, ``[measurement]``; a vehicle
+table, if any, is ignored) and a record, and returns a :class:`TrafficLog`, one
+:class:`WeighedVehicle` a vehicle:
+
+1. **Events** (:func:`bwim.events.find_events`): the intervals with something on the bridge, the
+   record read in chunks (bounded memory), its baseline removed, each gauge's noise level
+   ``sigma_j``; each event's samples by :func:`bwim.events.event_records`.
+2. **Axles** (:func:`bwim.axle_detection.detect_axles`): per event, each vehicle's entry time,
+   speed, axle count and spacings, with the ``[sensors] axle_detectors``.
+3. **Geometry step** (:func:`_geometry_step`): Method I (Eq. 3.58) on the found geometry, the
+   event's vehicles as geometry-only passages (:class:`bwim.problem.Passage` of kind "geometry")
+   of one problem, each gauge's residual weighted by ``1/sigma_j^2`` (Eq. 3.55's B, the
+   maximum-likelihood weighting).  The one place to swap in the joint geometry-and-weight NLP
+   (``bwim.estimators.geometry.fit_geometry``) when it lands.
+4. **Method** (``method`` other than "static"): :func:`bwim.identify` with that method (dp-usc,
+   mhe, dp, lfm) on the event's geometry-only problem; its weights are the row's.
+
+The events are independent, so they are weighed one by one in this process, in ``processes``
+local worker processes (:func:`bwim.studies.workers.run_in_processes`) or on a Dask cluster
+(``scheduler``); the parent reads the record and hands out one event's samples at a time.
+Vehicle numbers follow the order of entry over the whole log.  Units: SI (s, m, m/s, N).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+import math
+from pathlib import Path
+import time
+
+import numpy as np
+
+from bwim.validation import shown
+
+WEIGH_METHODS = ("static", "dp-usc", "mhe", "dp", "lfm")
+"""Methods :func:`weigh` runs on the found geometry ("static": Method I of the geometry step)."""
+
+
+# --------------------------------------------------------------------------- the log
+@dataclass(frozen=True)
+class WeighedVehicle:
+    """One vehicle of the traffic log (a row of ``vehicles.csv``).
+
+    vehicle : number, 1 first, in order of entry over the log.
+    entry_time_s : time at which the front axle is at x = 0 [s], in the record's time.
+    speed_m_s : [m/s]; axles : axle count.
+    gross_weight_N : sum of the axle weights [N]; axle_weights_N : front first [N].
+    spacings_m : gap from each axle to the next, front first [m].
+    warnings : result-flag codes (:mod:`bwim.trust`), empty when clean.
+    event : the event it was found in (1 first over the log); source : the record's file ("" for
+        a Record).
+    std_* : standard deviations [s, m/s, m, N] where the method gives them, else None.
+    """
+
+    vehicle: int
+    entry_time_s: float
+    speed_m_s: float
+    axles: int
+    gross_weight_N: float
+    axle_weights_N: tuple[float, ...]
+    spacings_m: tuple[float, ...]
+    warnings: tuple[str, ...] = ()
+    event: int = 0
+    source: str = ""
+    std_entry_time_s: float | None = None
+    std_speed_m_s: float | None = None
+    std_spacings_m: tuple[float, ...] | None = None
+    std_axle_weights_N: tuple[float, ...] | None = None
+    std_gross_weight_N: float | None = None
+
+    def __post_init__(self):
+        if isinstance(self.axles, bool) or int(self.axles) != self.axles or self.axles < 1:
+            raise ValueError(f"WeighedVehicle.axles must be a positive integer, got {shown(self.axles)}")
+        if len(self.axle_weights_N) != self.axles or len(self.spacings_m) != self.axles - 1:
+            raise ValueError(f"WeighedVehicle {self.vehicle}: {self.axles} axles need {self.axles} axle "
+                             f"weights and {self.axles - 1} spacings, got {len(self.axle_weights_N)} and "
+                             f"{len(self.spacings_m)}")
+        object.__setattr__(self, "axle_weights_N", tuple(float(w) for w in self.axle_weights_N))
+        object.__setattr__(self, "spacings_m", tuple(float(s) for s in self.spacings_m))
+        object.__setattr__(self, "warnings", tuple(str(w) for w in self.warnings))
+
+    def to_dict(self) -> dict:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+def log_columns(max_axles: int) -> list[str]:
+    """The columns of the traffic log ``vehicles.csv`` for at most ``max_axles`` axles: ``vehicle,
+    entry_time_s, speed_m_s, axles, gross_weight_N, axle_weight_1_N..axle_weight_K_N,
+    spacing_1_m..spacing_{K-1}_m, warnings`` (the simulator's truth, :func:`bwim.traffic.vehicle_columns`,
+    with ``warnings`` in place of ``event``)."""
+    from bwim.traffic import vehicle_columns
+
+    return vehicle_columns(max_axles)[:-1] + ["warnings"]
+
+
+def _cell(x) -> str:
+    return "" if x is None or not math.isfinite(float(x)) else repr(float(x))
+
+
+@dataclass(frozen=True)
+class TrafficLog:
+    """The vehicles :func:`weigh` found and weighed, in order of entry.
+
+    rows : the :class:`WeighedVehicle` s (also ``len``, iteration and indexing).
+    method : the method of the weights.
+    events : one summary dict an event (index, source, start, end, vehicles, the detection, the
+        solves' status and times); empty events included.
+    notes : one-line remarks (a vehicle table ignored, no vehicle found, ...).
+    times_s : wall time of each stage, summed over the events [s] (events, detection, geometry,
+        method).
+    """
+
+    rows: tuple[WeighedVehicle, ...]
+    method: str = "static"
+    events: tuple[dict, ...] = field(default=(), repr=False)
+    notes: tuple[str, ...] = ()
+    times_s: dict = field(default_factory=dict, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __iter__(self):
+        return iter(self.rows)
+
+    def __getitem__(self, i) -> WeighedVehicle:
+        return self.rows[i]
+
+    @property
+    def max_axles(self) -> int:
+        """K: the most axles of a vehicle in the log (1 for an empty log)."""
+        return max((r.axles for r in self.rows), default=1)
+
+    @property
+    def columns(self) -> list[str]:
+        """The columns of :meth:`to_csv` (:func:`log_columns`)."""
+        return log_columns(self.max_axles)
+
+    def to_csv(self, path) -> Path:
+        """Write the log as ``vehicles.csv`` (:attr:`columns`; cells empty where a vehicle has fewer
+        axles or a weight could not be computed; ``warnings`` "|"-joined codes), atomically."""
+        import csv
+
+        from bwim.io import replacing
+
+        k = self.max_axles
+        with replacing(path) as tmp:
+            with open(tmp, "w", newline="", encoding="utf-8") as fh:
+                w = csv.writer(fh)
+                w.writerow(self.columns)
+                for r in self.rows:
+                    w.writerow([r.vehicle, repr(r.entry_time_s), repr(r.speed_m_s), r.axles,
+                                _cell(r.gross_weight_N),
+                                *[_cell(x) for x in r.axle_weights_N], *[""] * (k - r.axles),
+                                *[_cell(x) for x in r.spacings_m], *[""] * (k - r.axles),
+                                "|".join(dict.fromkeys(r.warnings))])
+        return Path(path)
+
+
+def read_log(path) -> tuple[WeighedVehicle, ...]:
+    """Read a traffic log written by :meth:`TrafficLog.to_csv` (empty cells are NaN)."""
+    import csv
+
+    from bwim.validation import check_input_file
+
+    path = Path(path)
+    check_input_file(path, f"traffic log {path}")
+    with path.open(newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    num = (lambda c: float(c) if c != "" else math.nan)
+    out = []
+    for r in rows:
+        n = int(r["axles"])
+        out.append(WeighedVehicle(
+            vehicle=int(r["vehicle"]), entry_time_s=float(r["entry_time_s"]),
+            speed_m_s=float(r["speed_m_s"]), axles=n, gross_weight_N=num(r["gross_weight_N"]),
+            axle_weights_N=tuple(num(r[f"axle_weight_{i + 1}_N"]) for i in range(n)),
+            spacings_m=tuple(num(r[f"spacing_{i + 1}_m"]) for i in range(n - 1)),
+            warnings=tuple(c for c in r["warnings"].split("|") if c)))
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- one event
+def event_problem(problem, vehicles):
+    """The geometry-only problem of an event: ``problem``'s bridge, sensors and settings with
+    one passage of kind "geometry" a found vehicle (speed, entry time, axle offsets from the
+    spacings)."""
+    from bwim.problem import Passage
+
+    passages = tuple(Passage(float(v.speed_m_s), float(v.entry_time_s),
+                             axle_offsets=tuple(np.concatenate([[0.0], np.cumsum(v.spacings_m)])))
+                     for v in vehicles)
+    return replace(problem, passages=passages, weighing_only=False, traffic_record=None)
+
+
+def _split(values, vehicles):
+    out, a = [], 0
+    for v in vehicles:
+        out.append(tuple(float(x) for x in values[a:a + v.axles]))
+        a += v.axles
+    return out
+
+
+def _rows_from(estimate, vehicles, extra_warnings=()):
+    """Per-vehicle row dicts from one estimate of the event's geometry-only problem."""
+    codes = tuple(dict.fromkeys(w.code for w in estimate.warnings)) + tuple(extra_warnings)
+    if not estimate.solver_report.success:
+        codes += ("solver_failed",)
+    weights = _split(np.asarray(estimate.axle_weights, dtype=float), vehicles)
+    std = estimate.details.get("axle_weights_std_N")
+    stds = _split(np.asarray(std, dtype=float), vehicles) if std is not None else [None] * len(vehicles)
+    rows = []
+    for v, w, s in zip(vehicles, weights, stds):
+        rows.append({"entry_time_s": float(v.entry_time_s), "speed_m_s": float(v.speed_m_s),
+                     "axles": int(v.axles), "spacings_m": tuple(float(x) for x in v.spacings_m),
+                     "axle_weights_N": w, "gross_weight_N": float(sum(w)), "warnings": codes,
+                     "std_axle_weights_N": s,
+                     "std_gross_weight_N": (None if s is None else float(math.sqrt(sum(x * x for x in s))))})
+    return rows
+
+
+def _failed_rows(vehicles, code):
+    return [{"entry_time_s": float(v.entry_time_s), "speed_m_s": float(v.speed_m_s), "axles": int(v.axles),
+             "spacings_m": tuple(float(x) for x in v.spacings_m), "axle_weights_N": (math.nan,) * v.axles,
+             "gross_weight_N": math.nan, "warnings": (code,)} for v in vehicles]
+
+
+def _geometry_step(event_record, detection, lines, settings, problem=None):
+    """The vehicles of one event weighed on their found geometry: ``(rows, estimate)``.
+
+    Method I (Eq. 3.58) on the geometry-only problem of the event (:func:`event_problem`: the
+    detection's entry times, speeds and spacings), the residual of gauge j weighted by
+    ``1/sigma_j^2`` (Eq. 3.55's B; ``settings["noise_sigma"]``).  ``lines`` are the influence
+    lines (None: the FE beam's).  A geometry the event's samples do not cover, or a solve that
+    raises, gives rows with NaN weights flagged ``weigh_failed`` and estimate None.
+
+    This is where ``bwim.estimators.geometry.fit_geometry(event_record, detection, lines, ...)``
+    replaces the detection's geometry by the joint NLP's.
+    """
+    from bwim.api import identify
+
+    vehicles = list(detection.vehicles)
+    if not vehicles:
+        return [], None
+    sigma = np.asarray(settings["noise_sigma"], dtype=float)
+    options = {"weights": tuple(float(x) for x in 1.0 / sigma ** 2)}
+    if lines is not None:
+        options["influence_lines"] = lines
+    try:
+        estimate = identify(event_problem(problem, vehicles), event_record, method="static", **options)
+    except ValueError as exc:
+        return _failed_rows(vehicles, "weigh_failed"), str(exc)
+    return _rows_from(estimate, vehicles), estimate
+
+
+def weigh_event(task: dict) -> dict:
+    """Weigh one event (a worker's task): detection, geometry step and method.
+
+    ``task``: ``problem``, ``t``, ``z`` (baseline removed), ``event`` (its :class:`bwim.events.Event`
+    as a dict), ``noise_sigma``, ``method``, ``options`` (of the method), ``source``, ``plot``
+    (a PNG path or None).  Returns a dict: ``rows`` (per-vehicle dicts, unnumbered), ``summary``
+    (JSON-ready), ``times_s``.
+    """
+    from bwim.axle_detection import detect_axles
+    from bwim.record import Record
+
+    problem = task["problem"]
+    x = np.asarray(problem.sensor_positions, dtype=float)
+    rec = Record(t=np.asarray(task["t"]), measured_moments=np.asarray(task["z"]), sensor_positions=x,
+                 info={"event": task["event"]["index"]})
+    t0 = time.perf_counter()
+    found = detect_axles(rec, problem.bridge.span, axle_detectors=problem.axle_detectors,
+                         sigma=task["noise_sigma"])
+    t1 = time.perf_counter()
+    rows, estimate = _geometry_step(rec, found, task["options"].get("influence_lines"),
+                                    {"noise_sigma": task["noise_sigma"]}, problem=problem)
+    t2 = time.perf_counter()
+    method = task["method"]
+    if method != "static" and rows and not isinstance(estimate, str):
+        from bwim.api import identify
+
+        try:
+            estimate = identify(event_problem(problem, found.vehicles), rec, method=method, **task["options"])
+            rows = _rows_from(estimate, found.vehicles)
+        except ValueError as exc:
+            rows, estimate = _failed_rows(found.vehicles, "weigh_failed"), str(exc)
+    t3 = time.perf_counter()
+    ev = task["event"]
+    summary = {"event": ev["index"], "source": task["source"], "start_s": ev["start"], "end_s": ev["end"],
+               "peak_N_m": list(ev["peak"]), "sensors": list(ev["sensors"]), "method": method,
+               "vehicles": len(rows),
+               "detection": [{"entry_time_s": v.entry_time_s, "speed_m_s": v.speed_m_s, "axles": v.axles,
+                              "spacings_m": list(v.spacings_m), "axle_loads_N": list(v.axle_loads_N),
+                              "fit_residual": v.fit_residual} for v in found.vehicles],
+               "dropped_peaks": found.dropped_peaks}
+    if isinstance(estimate, str):
+        summary["error"] = estimate
+    elif estimate is not None:
+        summary.update({"solver": estimate.solver, "solver_status": estimate.solver_status,
+                        "solver_success": bool(estimate.solver_report.success),
+                        "iterations": estimate.iterations, "solve_time_s": estimate.time_s,
+                        "axle_weights_N": [float(w) for w in estimate.axle_weights],
+                        "warnings": [w.to_dict() for w in estimate.warnings]})
+        if task.get("plot") and estimate.fitted_moments is not None:
+            from bwim.plots import plot_fit
+            from bwim.scoring import on_times
+
+            tt = rec.t if estimate.t is None else np.asarray(estimate.t)
+            Path(task["plot"]).parent.mkdir(parents=True, exist_ok=True)
+            plot_fit(task["plot"], tt, on_times(rec.t, rec.measured_moments, tt),
+                     np.asarray(estimate.fitted_moments, dtype=float))
+    times = {"detection": t1 - t0, "geometry": t2 - t1, "method": t3 - t2}
+    summary["times_s"] = times
+    return {"rows": rows, "summary": summary, "times_s": times, "index": ev["index"]}
+
+
+# --------------------------------------------------------------------------- a record
+def _check_columns(problem, source) -> None:
+    """A measurements file's gauge columns against ``[sensors] positions`` (one line)."""
+    from bwim.io import iter_measurements
+
+    if isinstance(source, (str, Path)):
+        for _, z in iter_measurements(source, 2):
+            k = z.shape[1]
+            break
+        else:
+            raise ValueError(f"measurements file {source}: no samples")
+        label = f"measurements file {source}"
+    else:
+        k = np.asarray(source.measured_moments).shape[1]
+        label = "record"
+    n = len(problem.sensor_positions)
+    if k != n:
+        raise ValueError(f"{label}: {k} moment column(s) (M_1..M_{k}) but [sensors] positions lists {n} "
+                         f"gauge(s) at {list(problem.sensor_positions)} m")
+
+
+def event_tasks(problem, source, method: str = "static", options: dict | None = None,
+                events_settings=None, chunk_rows: int = 50_000, plot_dir=None, first_event: int = 1,
+                stats: dict | None = None):
+    """The events of one record (a Record or a measurements file) as :func:`weigh_event` tasks,
+    made one at a time while the record is read (bounded memory).  Event numbers start at
+    ``first_event``; ``stats`` (a dict) receives ``events`` (the count), ``detection`` (the
+    :class:`bwim.events.Detection`) and ``events_s`` (time spent finding and cutting them)."""
+    from bwim.events import event_records, find_events
+
+    stats = {} if stats is None else stats
+    _check_columns(problem, source)
+    t0 = time.perf_counter()
+    found = find_events(source, events_settings, chunk_rows=chunk_rows)
+    stats.update(events=len(found), detection=found, events_s=time.perf_counter() - t0)
+    name = str(source) if isinstance(source, (str, Path)) else ""
+    sigma = tuple(float(s) for s in found.noise_sigma)
+    it = event_records(source, found, chunk_rows=chunk_rows, sensor_positions=problem.sensor_positions)
+    while True:
+        t1 = time.perf_counter()
+        item = next(it, None)
+        stats["events_s"] += time.perf_counter() - t1
+        if item is None:
+            return
+        ev, rec = item
+        index = first_event + ev.index - 1
+        yield {"problem": problem, "t": rec.t, "z": rec.measured_moments, "noise_sigma": sigma,
+               "event": {"index": index, "start": ev.start, "end": ev.end, "peak": ev.peak,
+                         "sensors": ev.sensors},
+               "method": method, "options": dict(options or {}), "source": name,
+               "plot": (None if plot_dir is None else str(Path(plot_dir) / f"{index:04d}" / "fit.png"))}
+
+
+def check_method_options(problem, method: str, options: dict | None) -> None:
+    """Refuse an unknown method or an option that does not apply to it, before any work."""
+    from bwim.estimators.settings import settings_class
+
+    if method not in WEIGH_METHODS:
+        raise ValueError(f"--method {method!r} is not one of {', '.join(WEIGH_METHODS)}")
+    from dataclasses import fields
+
+    names = {f.name for f in fields(settings_class(method))}
+    bad = [k for k in (options or {}) if k not in names]
+    if bad:
+        raise ValueError(f"weigh: {', '.join(bad)} not a setting of method {method} "
+                         f"(its settings: {', '.join(sorted(names))})")
+
+
+def run_tasks(tasks, on_result, processes: int = 0, scheduler=None) -> None:
+    """``on_result(weigh_event(task))`` for every task: in this process (``processes`` 0), in
+    local worker processes (:func:`bwim.studies.workers.run_in_processes`, one BLAS thread each)
+    or on a Dask cluster (``scheduler``: an address or a ``distributed.Client``; the tasks of the
+    iterable are submitted in batches)."""
+    import os
+
+    if scheduler is not None:
+        from distributed import as_completed
+
+        from bwim.studies.study import _connect
+
+        client = _connect(scheduler)
+        try:
+            batch = []
+            for task in list(tasks) + [None]:
+                if task is not None:
+                    batch.append(task)
+                if len(batch) >= 64 or (task is None and batch):
+                    futures = client.map(weigh_event, batch, pure=False,
+                                         key=[f"bwim-weigh-{t['event']['index']}-{time.time_ns()}" for t in batch])
+                    for fut in as_completed(futures):
+                        on_result(fut.result())
+                    batch = []
+        finally:
+            if client is not scheduler:
+                client.close()
+        return
+    if not processes:
+        for task in tasks:
+            on_result(weigh_event(task))
+        return
+    from bwim.studies.workers import run_in_processes
+
+    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    for k in saved:
+        os.environ.setdefault(k, "1")
+    try:
+        run_in_processes(weigh_event, tasks, int(processes), on_result,
+                         describe=lambda t: f"event {t['event']['index']} of {t['source'] or 'the record'}")
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def number_rows(results, first_vehicle: int = 1):
+    """The :class:`WeighedVehicle` s of event results (any order), in order of entry, numbered
+    from ``first_vehicle``."""
+    rows = []
+    for res in sorted(results, key=lambda r: r["index"]):
+        for r in res["rows"]:
+            rows.append((r["entry_time_s"], res["index"], res["summary"]["source"], r))
+    rows.sort(key=lambda x: (x[1], x[0]))
+    out = []
+    for n, (_, ev, src, r) in enumerate(rows):
+        out.append(WeighedVehicle(vehicle=first_vehicle + n, event=ev, source=src, **r))
+    return out
+
+
+def weigh(problem, record, method: str = "static", progress=None, processes: int = 0,
+          scheduler=None, events_settings=None, chunk_rows: int = 50_000, plot_dir=None,
+          **options) -> TrafficLog:
+    """Find and weigh every vehicle of ``record`` (module docstring): a :class:`TrafficLog`.
+
+    Parameters
+    ----------
+    problem : a :class:`~bwim.problem.Problem`; only its bridge, sensors (``positions`` in the
+        order of the ``M_j`` columns, ``axle_detectors``) and ``[identification]`` are used (a
+        vehicle table is ignored, and the log's ``notes`` say so).
+    record : a :class:`~bwim.record.Record` or the path of a measurements file ``t, M_1..M_k``
+        (read in chunks of ``chunk_rows`` rows).
+    method : "static" (Method I on the found geometry) or "dp-usc", "mhe", "dp", "lfm".
+    progress : ``progress(done, total, task)`` as the events are weighed (:mod:`bwim.progress`).
+    processes : local worker processes (0: this process); scheduler : a Dask scheduler.
+    events_settings : :class:`bwim.events.EventSettings`.
+    plot_dir : if given, each event's ``NNNN/fit.png`` (measured against fitted moments).
+    options : settings of the method (``influence_lines``, ``regularization``, ...).
+
+    A record with a gap in time or a non-uniform step is refused naming the time
+    (:func:`bwim.events.find_events`); gauge columns other than ``[sensors] positions``: one line.
+    """
+    check_method_options(problem, method, options)
+    notes = []
+    if not problem.weighing_only:
+        notes.append("the problem's vehicle table is ignored: the vehicles are found in the record")
+    stats = {}
+    tasks = event_tasks(problem, record, method, options, events_settings, chunk_rows, plot_dir,
+                        stats=stats)
+    results = []
+    first = next(tasks, None)                        # finds the events (stats) before any weighing
+
+    def feed():
+        if first is not None:
+            yield first
+            yield from tasks
+
+    def on_result(res):
+        results.append(res)
+        if progress is not None:
+            progress(len(results), stats["events"], "events weighed")
+
+    run_tasks(feed(), on_result, processes, scheduler)
+    rows = number_rows(results)
+    if not rows:
+        notes.append(f"no vehicle found in the record ({stats['events']} event(s))")
+    times = {"events": stats["events_s"]}
+    for key in ("detection", "geometry", "method"):
+        times[key] = float(sum(r["times_s"][key] for r in results))
+    return TrafficLog(rows=tuple(rows), method=method,
+                      events=tuple(r["summary"] for r in sorted(results, key=lambda r: r["index"])),
+                      notes=tuple(notes), times_s=times)
