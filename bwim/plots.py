@@ -359,3 +359,35 @@ def plot_study_classes(study, classes, path) -> Path:
     _savefig(fig, path, 110)
     plt.close(fig)
     return path
+
+
+def plot_traffic_distributions(log, path, truth=None) -> Path:
+    """Histograms of a traffic log's gross weights and axle loads [kN] and speeds [m/s] (``bwim
+    weigh``'s ``distributions.png``), the truth's (:func:`bwim.traffic.read_vehicles`) as lines."""
+    import numpy as np
+
+    plt = _pyplot()
+    found = {"gross weight [kN]": [r.gross_weight_N / 1e3 for r in log],
+             "axle load [kN]": [w / 1e3 for r in log for w in r.axle_weights_N],
+             "speed [m/s]": [r.speed_m_s for r in log]}
+    true = None if truth is None else {
+        "gross weight [kN]": [v.gross_weight / 1e3 for v in truth],
+        "axle load [kN]": [w / 1e3 for v in truth for w in v.axle_weights],
+        "speed [m/s]": [v.speed for v in truth]}
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    for ax, (name, values) in zip(axes, found.items()):
+        v = np.asarray(values, dtype=float)
+        v = v[np.isfinite(v)]
+        both = np.concatenate([v, np.asarray(true[name], dtype=float)]) if true else v
+        bins = np.histogram_bin_edges(both if both.size else np.zeros(1), bins=20)
+        ax.hist(v, bins=bins, color="C0", alpha=0.7, label="found")
+        if true:
+            ax.hist(true[name], bins=bins, histtype="step", color="k", lw=1.2, label="true")
+        ax.set_xlabel(name)
+        ax.set_ylabel("count")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"Traffic log: {len(log)} vehicles ({log.method})")
+    fig.tight_layout()
+    _savefig(fig, path, 110)
+    plt.close(fig)
+    return Path(path)

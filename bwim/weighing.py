@@ -498,3 +498,184 @@ def weigh(problem, record, method: str = "static", progress=None, processes: int
     return TrafficLog(rows=tuple(rows), method=method,
                       events=tuple(r["summary"] for r in sorted(results, key=lambda r: r["index"])),
                       notes=tuple(notes), times_s=times)
+
+
+# --------------------------------------------------------------------------- many files
+PARTS = "parts"
+"""Folder of ``weigh_files``'s per-file results (``PARTS/<name>-<hash>.json``): what a rerun reuses."""
+LOCK = "weigh.lock"
+
+
+def measurement_files(spec) -> list[Path]:
+    """The measurements files of ``--measurements``: a file, a folder (its ``*.csv``) or a glob
+    pattern, sorted by path; a ValueError naming the argument when none is found."""
+    import glob
+
+    p = Path(spec)
+    if p.is_dir():
+        files = sorted(q for q in p.glob("*.csv") if q.is_file())
+        where = f"folder {spec}"
+    elif p.is_file():
+        return [p]
+    else:
+        files = sorted(Path(q) for q in glob.glob(str(spec)) if Path(q).is_file())
+        where = f"pattern {spec!r}"
+        if not any(c in str(spec) for c in "*?["):
+            raise FileNotFoundError(2, "No such file or directory", str(spec))
+    if not files:
+        raise ValueError(f"--measurements: no measurements file (*.csv) in the {where}")
+    return files
+
+
+def _part_path(out: Path, file: Path) -> Path:
+    import hashlib
+
+    digest = hashlib.sha1(str(file.resolve()).encode()).hexdigest()[:10]
+    return out / PARTS / f"{file.stem}-{digest}.json"
+
+
+def _fingerprint(problem, file: Path, method: str, options: dict) -> dict:
+    """What a file's result depends on: the file (size, modification time), the problem's
+    contents, the method and its options."""
+    import hashlib
+
+    st = file.stat()
+    text = problem.source.read_bytes() if problem.source is not None and Path(problem.source).is_file() else repr(problem).encode()
+    return {"file": str(file.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
+            "problem": hashlib.sha1(text).hexdigest(), "method": method,
+            "options": {k: str(v) for k, v in sorted(options.items())}}
+
+
+@dataclass(frozen=True)
+class WeighRun:
+    """What :func:`weigh_files` did: the log, the files weighed now and those reused."""
+
+    log: TrafficLog
+    files: tuple[str, ...]
+    computed: tuple[str, ...]
+    reused: tuple[str, ...]
+    wall_time_s: float
+    workers: int | str
+
+
+def weigh_files(problem, files, out, method: str = "static", processes: int = 0, scheduler=None,
+                plot: bool = False, progress=None, events_settings=None, say=None, **options) -> WeighRun:
+    """Weigh every file of ``files`` into the folder ``out``, resumably: one log for all.
+
+    Each file's events are weighed (:func:`weigh_event`) in this process, in ``processes`` local
+    worker processes or on a Dask cluster (``scheduler``), the parent reading the files one after
+    another and handing out one event at a time; a file's result is kept in
+    ``out/parts/<name>-<hash>.json`` as soon as its last event is in, and a rerun reuses the
+    results whose file (size, modification time), problem, method and options are unchanged.
+    ``out`` is locked for the run (``out/weigh.lock``, :func:`bwim.studies.lock.locked`).  The
+    merged log numbers the events and vehicles over the files in path order (events from 1,
+    vehicles from 1 in order of entry).  ``plot``: each event's fit.png (kept beside its part).
+    """
+    import json
+
+    from bwim.studies.lock import locked
+
+    check_method_options(problem, method, options)
+    files = [Path(f) for f in files]
+    out = Path(out)
+    (out / PARTS).mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    with locked(out, name=LOCK, **({"say": say} if say else {})):
+        parts, todo = {}, []
+        for f in files:
+            fp = _fingerprint(problem, f, method, options)
+            path = _part_path(out, f)
+            if path.is_file():
+                try:
+                    part = json.loads(path.read_text())
+                except ValueError:
+                    part = None
+                if part is not None and part.get("fingerprint") == fp:
+                    parts[f] = part
+                    continue
+            todo.append((f, fp, path))
+        pending = {}                                   # file -> {"fp", "path", "events", "results"}
+        found_total = {"events": sum(len(p["results"]) for p in parts.values())}
+        done_count = {"n": found_total["events"]}
+
+        def finish(f):
+            st = pending.pop(f)
+            part = {"fingerprint": st["fp"], "events": st["events"], "events_s": st["stats"]["events_s"],
+                    "results": sorted(st["results"], key=lambda r: r["index"])}
+            from bwim.io import write_text
+
+            write_text(st["path"], json.dumps(part, allow_nan=True))
+            parts[f] = part
+
+        def tasks():
+            for f, fp, path in todo:
+                stats = {}
+                pending[f] = {"fp": fp, "path": path, "results": [], "stats": stats, "events": None}
+                gen = event_tasks(problem, f, method, options, events_settings,
+                                  plot_dir=(path.with_suffix("") if plot else None), stats=stats)
+                first = next(gen, None)
+                pending[f]["events"] = stats["events"]
+                found_total["events"] += stats["events"]
+                if first is None:
+                    finish(f)
+                    continue
+                for task in [first, *gen]:
+                    task["file_key"] = str(f)
+                    yield task
+
+        def on_result(res):
+            f = Path(res["summary"]["source"])
+            st = pending[f]
+            st["results"].append(res)
+            done_count["n"] += 1
+            if progress is not None:
+                progress(done_count["n"], max(found_total["events"], done_count["n"]), "events weighed")
+            if st["events"] is not None and len(st["results"]) == st["events"]:
+                finish(f)
+
+        if todo:
+            run_tasks(tasks(), on_result, processes, scheduler)
+        log = _merge(problem, files, parts, method, out, plot)
+    workers = "dask" if scheduler is not None else int(processes)
+    return WeighRun(log=log, files=tuple(str(f) for f in files),
+                    computed=tuple(str(f) for f, _, _ in todo),
+                    reused=tuple(str(f) for f in files if str(f) not in {str(g) for g, _, _ in todo}),
+                    wall_time_s=time.perf_counter() - t_start, workers=workers)
+
+
+def _merge(problem, files, parts, method, out: Path, plot: bool) -> TrafficLog:
+    """One log of the files' parts, in path order: events and vehicles numbered over all."""
+    results, offset, times = [], 0, {"events": 0.0, "detection": 0.0, "geometry": 0.0, "method": 0.0}
+    for f in files:
+        part = parts[f]
+        times["events"] += float(part.get("events_s", 0.0))
+        for res in part["results"]:
+            local = res["index"]
+            res = dict(res, index=offset + local, summary=dict(res["summary"], event=offset + local,
+                                                                file_event=local, source=str(f)))
+            for key in ("detection", "geometry", "method"):
+                times[key] += float(res["times_s"][key])
+            res["rows"] = [dict(r, spacings_m=tuple(r["spacings_m"]), axle_weights_N=tuple(r["axle_weights_N"]),
+                                warnings=tuple(r["warnings"]),
+                                **({"std_axle_weights_N": tuple(r["std_axle_weights_N"])}
+                                   if r.get("std_axle_weights_N") is not None else {}))
+                           for r in res["rows"]]
+            if plot:
+                res["plot_from"] = str(_part_path(out, f).with_suffix("") / f"{local:04d}" / "fit.png")
+            results.append(res)
+        offset += int(part["events"])
+    rows = number_rows(results)
+    notes = []
+    if not problem.weighing_only:
+        notes.append("the problem's vehicle table is ignored: the vehicles are found in the record")
+    if not rows:
+        notes.append(f"no vehicle found in the record{'s' if len(files) > 1 else ''} ({offset} event(s))")
+    summaries = []
+    for res in sorted(results, key=lambda r: r["index"]):
+        s = dict(res["summary"])
+        s["vehicle_numbers"] = [r.vehicle for r in rows if r.event == res["index"]]
+        if plot:
+            s["_plot_from"] = res.get("plot_from")
+        summaries.append(s)
+    return TrafficLog(rows=tuple(rows), method=method, events=tuple(summaries), notes=tuple(notes),
+                      times_s=times)

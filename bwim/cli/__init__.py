@@ -1,4 +1,4 @@
-"""Command line: ``bwim simulate``, ``identify``, ``calibrate``, ``study``, ``explain`` (also
+"""Command line: ``bwim simulate``, ``identify``, ``weigh``, ``calibrate``, ``study``, ``explain`` (also
 ``python -m bwim``).
 
 One module a command (:mod:`bwim.cli.simulate`, ...), each with ``add_parser(sub)``, which adds
@@ -14,9 +14,9 @@ from __future__ import annotations
 import argparse
 import sys
 
-from bwim.cli import calibrate, explain, identify, simulate, study
+from bwim.cli import calibrate, explain, identify, simulate, study, weigh
 
-COMMANDS = (simulate, identify, calibrate, study, explain)
+COMMANDS = (simulate, identify, weigh, calibrate, study, explain)
 """The command modules, in the order ``bwim --help`` lists them."""
 
 ERROR_LENGTH = 1000

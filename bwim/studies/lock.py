@@ -59,7 +59,7 @@ def pid_running(pid: int) -> bool:
 
 def _refusal(path: Path, pid) -> StudyLocked:
     who = f"process {pid}" if pid else "another process"
-    return StudyLocked(f"{path}: the output folder is locked by {who}, a `bwim study` still running into "
+    return StudyLocked(f"{path}: the output folder is locked by {who}, a `bwim {path.stem}` still running into "
                        f"{path.parent}; wait for it to end or use another --out (remove the lock file only "
                        f"if no such process runs)")
 
@@ -69,13 +69,14 @@ def _say(message: str) -> None:
 
 
 @contextmanager
-def locked(out, say=_say):
-    """Hold the lock of output folder ``out`` (which must exist) for the ``with`` block.
+def locked(out, say=_say, name: str = LOCK_FILE):
+    """Hold the lock of output folder ``out`` (which must exist) for the ``with`` block
+    (``name``: the lock file's, e.g. ``weigh.lock`` for ``bwim weigh``).
 
     Raises :class:`StudyLocked` if another live process holds it; a stale lock (its owner gone) is
     taken over and ``say`` is called with a line that says so.  The lock file is removed on exit.
     """
-    path = Path(out) / LOCK_FILE
+    path = Path(out) / name
     fd = _acquire_flock(path, say) if fcntl is not None else _acquire_exclusive(path, say)
     try:
         yield path
