@@ -12,7 +12,10 @@ This is the only module that knows the TOML keys.  A problem file has the sectio
                     entry_time and a vehicle description (``file`` or inline)
 ``[traffic]``       in place of both: a continuous record of traffic (see below)
 (none of them)      a weighing problem: bridge, sensors and measurement only; the vehicles
-                    are found in a record by :func:`bwim.weigh` (:attr:`Problem.weighing_only`)
+                    are found in a record by :func:`bwim.weigh` (:attr:`Problem.weighing_only`);
+                    an empty ``[vehicle]`` table: one vehicle whose geometry (speed, entry
+                    time, axles, spacings) ``bwim identify`` finds in the record
+                    (:attr:`Problem.geometry_from_record`)
 ``[road]``          profile ("smooth", "ISO-A".."ISO-H" or a CSV path), seed
 ``[sensors]``       positions [m from the left support]; optional ``axle_detectors``: those of
                     the positions that serve as axle detectors (:mod:`bwim.axle_detection`)
@@ -351,6 +354,9 @@ class Problem:
     """True for a problem file without a vehicle table: ``passages`` is ``()`` (the vehicles are
     found in the record by :func:`bwim.weigh`); simulate and identify refuse it
     (:meth:`require_passages`)."""
+    geometry_from_record: bool = False
+    """True for an empty ``[vehicle]`` table (weighing-only as well): one vehicle, whose geometry
+    ``bwim identify`` finds in the record (:func:`bwim.weighing.found_vehicle_problem`)."""
 
     def __post_init__(self):
         pos = check_finite_array("sensors.positions", self.sensor_positions)
@@ -362,6 +368,9 @@ class Problem:
         object.__setattr__(self, "sensor_positions", tuple(float(p) for p in pos))
         object.__setattr__(self, "axle_detectors", _axle_detectors(self.axle_detectors, pos))
         passages = self.passages
+        if self.geometry_from_record and not self.weighing_only:
+            raise ValueError("geometry_from_record: a problem whose geometry is found in the record "
+                             "is weighing-only (no passages)")
         if self.weighing_only:
             if passages not in ((), []) or self.traffic_record is not None:
                 raise ValueError("a weighing-only problem has no passages and no [traffic]")
@@ -391,6 +400,10 @@ class Problem:
         """Refuse a weighing-only problem (no vehicle table) for ``what`` in one line."""
         if self.weighing_only:
             name = f" {self.source.name}" if self.source is not None else ""
+            if self.geometry_from_record:
+                raise ValueError(f"{what}: the problem{name}'s [vehicle] table gives no geometry (speed, "
+                                 f"entry_time, axle_spacings) nor a vehicle model: its geometry is found "
+                                 f"in a record by bwim identify (the command), not by {what}")
             raise ValueError(f"{what}: the problem{name} has no vehicle table ([vehicle], [[vehicles]] "
                              f"or [traffic]): it is a weighing problem; weigh a record with it "
                              f"(bwim weigh PROBLEM --measurements REC.csv, or bwim.weigh)")
@@ -481,6 +494,7 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     _no_leftovers(b, "bridge")
 
     traffic = None
+    found_geometry = False
     if "traffic" in data:
         if "vehicle" in data or "vehicles" in data or "forces" in data:
             raise ValueError("problem: [traffic] replaces [vehicle], [[vehicles]] and [[forces]]; "
@@ -493,6 +507,9 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
             raise ValueError("problem: [[forces]] replace the vehicle model of a [vehicle] table; "
                              "give either [[vehicles]] or [[forces]], not both")
         passages = _vehicles(data.pop("vehicles"), source)
+    elif "vehicle" in data and data["vehicle"] == {} and "forces" not in data:
+        data.pop("vehicle")
+        passages, found_geometry = (), True    # one vehicle, its geometry found in the record
     elif "vehicle" in data or "forces" in data:
         passages = (_vehicle_table(_section(data, "vehicle"), data, source),)
     else:
@@ -530,7 +547,7 @@ def problem_from_dict(data: dict, source: Path | None = None) -> Problem:
     return Problem(bridge=bridge, sensor_positions=sensors, passages=passages, road=road,
                    measurement=measurement, simulation=simulation, identification=identification,
                    source=source, traffic_record=traffic, axle_detectors=detectors,
-                   weighing_only=not passages)
+                   weighing_only=not passages, geometry_from_record=found_geometry)
 
 
 def _axle_detectors(value, positions) -> tuple[float, ...]:

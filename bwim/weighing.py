@@ -192,7 +192,8 @@ def event_problem(problem, vehicles):
     passages = tuple(Passage(float(v.speed_m_s), float(v.entry_time_s),
                              axle_offsets=tuple(np.concatenate([[0.0], np.cumsum(v.spacings_m)])))
                      for v in vehicles)
-    return replace(problem, passages=passages, weighing_only=False, traffic_record=None)
+    return replace(problem, passages=passages, weighing_only=False, geometry_from_record=False,
+                   traffic_record=None)
 
 
 def _split(values, vehicles):
@@ -679,3 +680,33 @@ def _merge(problem, files, parts, method, out: Path, plot: bool) -> TrafficLog:
         summaries.append(s)
     return TrafficLog(rows=tuple(rows), method=method, events=tuple(summaries), notes=tuple(notes),
                       times_s=times)
+
+
+# --------------------------------------------------------------------------- one vehicle
+def found_vehicle_problem(problem, record):
+    """The geometry-only problem of the one vehicle of ``record`` (a problem with an empty
+    ``[vehicle]`` table, :attr:`bwim.problem.Problem.geometry_from_record`) and the
+    :class:`~bwim.axle_detection.DetectedVehicle`: the whole record is the event (a crossing's
+    record: no baseline to remove), its axles, speed and spacings found by
+    :func:`bwim.axle_detection.detect_axles` as :func:`weigh` finds them; ``bwim identify`` then
+    weighs the record on it.  A ValueError in one line when the record holds no vehicle or more
+    than one."""
+    from bwim.axle_detection import detect_axles
+
+    _check_columns(problem, record)
+    vehicles = list(detect_axles((record.t, record.measured_moments), problem.bridge.span,
+                                 axle_detectors=problem.axle_detectors,
+                                 sensor_positions=problem.sensor_positions).vehicles)
+    if len(vehicles) != 1:
+        what = "no vehicle" if not vehicles else f"{len(vehicles)} vehicles (entry times " + ", ".join(
+            f"{v.entry_time_s:.3f}" for v in vehicles) + " s)"
+        raise ValueError(f"identify: the [vehicle] table gives no geometry, and the record holds {what}, "
+                         f"not one: weigh it with bwim weigh, or give speed, entry_time and axle_spacings")
+    v = vehicles[0]
+    t = np.asarray(record.t, dtype=float)
+    # a crossing's record starts as the front axle enters: a detected entry up to a few samples
+    # before the first sample is that sample (else the record would not cover the crossing)
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.0
+    if t[0] - 10 * dt <= v.entry_time_s < t[0]:
+        v = replace(v, entry_time_s=float(t[0]))
+    return event_problem(problem, [v]), v

@@ -217,3 +217,26 @@ def test_the_bundled_traffic_record_is_a_fresh_simulation_of_traffic_toml(tmp_pa
     assert weighing.sensor_positions == problem.sensor_positions
     assert weighing.axle_detectors == problem.axle_detectors
     assert weighing.bridge == problem.bridge and isinstance(bwim.weigh, object)
+
+
+def test_identify_with_a_vehicle_table_without_geometry_finds_the_one_vehicle(data, capsys):
+    import json
+
+    problem = data / "no_geometry.toml"
+    problem.write_text(WEIGH_TOML.replace("[sensors]", "[vehicle]\n[sensors]"))
+    assert load_problem(problem).geometry_from_record
+    out = data / "ident_found"
+    code = cli.main(["identify", str(problem), "--measurements", str(data / "halves" / "a.csv"),
+                     "--out", str(out)])
+    printed = capsys.readouterr()
+    assert code == 0, printed.err
+    assert "found in the record: 2 axles" in printed.out
+    summary = json.loads((out / "summary.json").read_text())
+    true = read_vehicles(data / "record" / "vehicles.csv")[0]
+    assert summary["found_geometry"]["axles"] == 2
+    assert abs(summary["found_geometry"]["entry_time_s"] - true.entry_time) < 0.05
+    assert abs(summary["gross_weight_N"] / true.gross_weight - 1) < 0.03
+    code = cli.main(["identify", str(problem), "--measurements", str(quiet_record(data / "quiet3.csv")),
+                     "--out", str(data / "ident_quiet")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "holds no vehicle" in err

@@ -167,11 +167,19 @@ def run(args) -> int:
                                                   getattr(args, "truth", None),
                                                   getattr(args, "influence_lines", None)])
     problem = load_problem(args.problem)
-    problem.require_passages("identify")
+    found = None
+    if not problem.geometry_from_record:
+        problem.require_passages("identify")
     options = estimator_options(args)
     check_flags(args.method, options)
-    check_method(args.method, settings_for(args.method, problem, **options), problem)  # before any data
+    if not problem.geometry_from_record:
+        check_method(args.method, settings_for(args.method, problem, **options), problem)  # before any data
     record = read_measurements(args.measurements)   # checked against the problem by api.identify
+    if problem.geometry_from_record:                 # an empty [vehicle]: bwim weigh's path, one vehicle
+        from bwim.weighing import found_vehicle_problem
+
+        problem, found = found_vehicle_problem(problem, record)
+        check_method(args.method, settings_for(args.method, problem, **options), problem)
     truth = read_truth(args.truth, problem) if getattr(args, "truth", None) else None
     if truth is not None:
         check_truth_covers(truth, record.t)         # before the solve, not after it
@@ -182,6 +190,9 @@ def run(args) -> int:
 
     extra = {"problem": str(args.problem), "measurements": str(args.measurements),
              "samples": record.n_samples, "sampling_rate_Hz": record.sampling_rate}
+    if found is not None:
+        extra["found_geometry"] = {"entry_time_s": found.entry_time_s, "speed_m_s": found.speed_m_s,
+                                   "axles": found.axles, "spacings_m": list(found.spacings_m)}
     if truth is not None:
         true_w, source = true_axle_weights(problem, truth)
         extra["true_axle_weights_N"] = true_w.tolist()
@@ -226,6 +237,9 @@ def run(args) -> int:
     weights = ", ".join(f"{w / 1e3:.2f}" for w in estimate.axle_weights)
     flagged = (f"; flagged: {', '.join(dict.fromkeys(w.code for w in estimate.warnings))}"
                if estimate.warnings else "")
+    if found is not None:
+        print(f"found in the record: {found.axles} axles, speed {found.speed_m_s:.3f} m/s, entry time "
+              f"{found.entry_time_s:.4f} s, spacings {', '.join(f'{d:.3f}' for d in found.spacings_m)} m")
     print(f"{estimate.method} ({estimate.solver}, {estimate.solver_status}, {estimate.iterations} "
           f"iterations, {estimate.time_s:.3f} s): axle weights [{weights}] kN, gross "
           f"{estimate.gross_weight / 1e3:.2f} kN{flagged}; wrote {', '.join(str(p) for p in written)}")
