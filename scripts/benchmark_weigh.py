@@ -81,7 +81,8 @@ def weigh(folder: Path, processes: int, method: str) -> dict:
            "--processes", str(processes), "--method", method]
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    log = open(folder / f"weigh_{method}.stderr", "w")          # the progress lines, kept
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=log, text=True,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)))
     peak = [0.0]
 
@@ -91,7 +92,9 @@ def weigh(folder: Path, processes: int, method: str) -> dict:
             time.sleep(0.2)
     th = threading.Thread(target=sample, daemon=True)
     th.start()
-    stdout, stderr = proc.communicate()
+    stdout, _ = proc.communicate()
+    log.close()
+    stderr = (folder / f"weigh_{method}.stderr").read_text()
     wall = time.perf_counter() - t0
     th.join()
     load1 = os.getloadavg()
