@@ -7,7 +7,8 @@ matplotlib gives one clear error when a figure is asked for, and never on import
 Figures: a simulated record (:func:`plot_record`), ``bwim identify --plot`` (:func:`plot_fit`,
 :func:`plot_estimate_extras`), ``bwim calibrate --plot`` (:func:`plot_calibration`),
 ``bwim explain --plot`` (:func:`plot_sparsity`) and a study's report
-(:func:`plot_study_distributions`, :func:`plot_study_against`, :func:`plot_study_classes`).
+(:func:`plot_study_distributions`, :func:`plot_study_against`, :func:`plot_study_classes`);
+``bwim weigh``'s report (:func:`plot_traffic_distributions`).
 """
 from __future__ import annotations
 
