@@ -239,7 +239,7 @@ def test_no_bundled_problem_is_near_the_limits():
         if "[study]" in path.read_text():
             continue
         problem = bwim.load_problem(path)
-        if problem.crosses != "geometry":
+        if problem.crosses not in ("geometry", None):       # None: a weighing problem, nothing to simulate
             grid = time_grid(problem)
             cost = sizes.check_simulation(problem, grid.time_step, grid.n_steps)
             assert cost.memory_bytes < max_bytes / 4 and cost.seconds < max_seconds / 4, path.name
