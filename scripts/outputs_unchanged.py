@@ -37,7 +37,7 @@ MEASURED = {
     "static_5axle.toml": ("data/five_axle_record.csv", []),
 }
 STATIC_ONLY = {"static_3axle.toml", "static_5axle.toml", "event_two_trucks.toml"}
-SKIP = {"study_grid.toml", "study_population.toml"}
+SKIP = {"study_grid.toml", "study_population.toml", "weigh.toml"}   # weigh.toml: bwim weigh, no simulation
 SIMULATE_ONLY = {"traffic.toml"}    # a record of many vehicles: simulated, not identified
 METHODS = ("static", "dp", "dp-usc", "mhe")
 
