@@ -9,11 +9,13 @@ table, if any, is ignored) and a record, and returns a :class:`TrafficLog`, one
    ``sigma_j``; each event's samples by :func:`bwim.events.event_records`.
 2. **Axles** (:func:`bwim.axle_detection.detect_axles`): per event, each vehicle's entry time,
    speed, axle count and spacings, with the ``[sensors] axle_detectors``.
-3. **Geometry step** (:func:`_geometry_step`): Method I (Eq. 3.58) on the found geometry, the
-   event's vehicles as geometry-only passages (:class:`bwim.problem.Passage` of kind "geometry")
-   of one problem, each gauge's residual weighted by ``1/sigma_j^2`` (Eq. 3.55's B, the
-   maximum-likelihood weighting).  The one place to swap in the joint geometry-and-weight NLP
-   (``bwim.estimators.geometry.fit_geometry``) when it lands.
+3. **Geometry step** (:func:`_geometry_step`): by default the joint geometry-and-weight NLP
+   (:func:`bwim.estimators.geometry.fit_geometry`): every vehicle's entry time, speed, spacings
+   and axle weights of the event fitted together from the detection's estimate, each gauge's
+   residual over its noise sigma (Eq. 3.55's B, the maximum-likelihood weighting), the axle
+   count by an information criterion, standard errors from the Gauss-Newton curvature;
+   ``geometry="detection"``: Method I (Eq. 3.58) on the detection's geometry as found, with
+   the same weighting.
 4. **Method** (``method`` other than "static"): :func:`bwim.identify` with that method (dp-usc,
    mhe, dp, lfm) on the event's geometry-only problem; its weights are the row's.
 
@@ -228,23 +230,57 @@ def _failed_rows(vehicles, code):
              "gross_weight_N": math.nan, "warnings": (code,)} for v in vehicles]
 
 
-def _geometry_step(event_record, detection, lines, settings, problem=None):
-    """The vehicles of one event weighed on their found geometry: ``(rows, estimate)``.
+GEOMETRIES = ("nlp", "detection")
+"""Where a row's geometry comes from: "nlp" (default: the joint geometry-and-weight NLP,
+:func:`bwim.estimators.geometry.fit_geometry`, started from the detection) or "detection" (the
+detection's geometry as found, weighed by Method I on it)."""
 
+
+def _nlp_rows(fit):
+    """Per-vehicle row dicts of a :class:`~bwim.estimators.geometry.GeometryFit`."""
+    codes_event = tuple(w.code for w in fit.warnings)
+    if not fit.solver.success:
+        codes_event += ("solver_failed",)
+    rows = []
+    for v in fit.vehicles:
+        codes = tuple(dict.fromkeys(tuple(w.code for w in v.warnings) + codes_event))
+        rows.append({"entry_time_s": float(v.entry_time_s), "speed_m_s": float(v.speed_m_s),
+                     "axles": int(v.axles), "spacings_m": tuple(float(x) for x in v.spacings_m),
+                     "axle_weights_N": tuple(float(x) for x in v.axle_weights_N),
+                     "gross_weight_N": float(v.gross_weight_N), "warnings": codes,
+                     "std_axle_weights_N": tuple(float(x) for x in v.std_axle_weights_N),
+                     "std_gross_weight_N": float(v.std_gross_weight_N)})
+    return rows
+
+
+def _geometry_step(event_record, detection, lines, settings, problem=None):
+    """The vehicles of one event on their geometry: ``(rows, vehicles, estimate)``.
+
+    ``settings["geometry"]`` "nlp" (default): the joint NLP
+    (:func:`bwim.estimators.geometry.fit_geometry`: entry times, speeds, spacings and axle
+    weights of the event's vehicles fitted together from the detection's estimate, each gauge's
+    residual over its noise sigma, the axle count by BIC), its weights the rows'.  "detection":
     Method I (Eq. 3.58) on the geometry-only problem of the event (:func:`event_problem`: the
     detection's entry times, speeds and spacings), the residual of gauge j weighted by
     ``1/sigma_j^2`` (Eq. 3.55's B; ``settings["noise_sigma"]``).  ``lines`` are the influence
-    lines (None: the FE beam's).  A geometry the event's samples do not cover, or a solve that
-    raises, gives rows with NaN weights flagged ``weigh_failed`` and estimate None.
-
-    This is where ``bwim.estimators.geometry.fit_geometry(event_record, detection, lines, ...)``
-    replaces the detection's geometry by the joint NLP's.
+    lines (None: the FE beam's).  ``vehicles`` carry the geometry the method then runs on; a
+    geometry the event's samples do not cover, or a solve that raises, gives rows with NaN weights
+    flagged ``weigh_failed`` and the error's text as ``estimate``.
     """
     from bwim.api import identify
 
     vehicles = list(detection.vehicles)
     if not vehicles:
-        return [], None
+        return [], [], None
+    if settings.get("geometry", "nlp") == "nlp":
+        from bwim.estimators.geometry import fit_geometry
+        from bwim.influence import resolve
+
+        try:
+            fit = fit_geometry(event_record, detection, resolve(problem, lines))
+        except ValueError as exc:
+            return _failed_rows(vehicles, "weigh_failed"), vehicles, str(exc)
+        return _nlp_rows(fit), list(fit.vehicles), fit
     sigma = np.asarray(settings["noise_sigma"], dtype=float)
     options = {"weights": tuple(float(x) for x in 1.0 / sigma ** 2)}
     if lines is not None:
@@ -252,8 +288,8 @@ def _geometry_step(event_record, detection, lines, settings, problem=None):
     try:
         estimate = identify(event_problem(problem, vehicles), event_record, method="static", **options)
     except ValueError as exc:
-        return _failed_rows(vehicles, "weigh_failed"), str(exc)
-    return _rows_from(estimate, vehicles), estimate
+        return _failed_rows(vehicles, "weigh_failed"), vehicles, str(exc)
+    return _rows_from(estimate, vehicles), vehicles, estimate
 
 
 def weigh_event(task: dict) -> dict:
@@ -275,18 +311,22 @@ def weigh_event(task: dict) -> dict:
     found = detect_axles(rec, problem.bridge.span, axle_detectors=problem.axle_detectors,
                          sigma=task["noise_sigma"])
     t1 = time.perf_counter()
-    rows, estimate = _geometry_step(rec, found, task["options"].get("influence_lines"),
-                                    {"noise_sigma": task["noise_sigma"]}, problem=problem)
+    rows, vehicles, estimate = _geometry_step(
+        rec, found, task["options"].get("influence_lines"),
+        {"noise_sigma": task["noise_sigma"], "geometry": task.get("geometry", "nlp")}, problem=problem)
+    from bwim.estimators.geometry import GeometryFit
+
+    fit = estimate if isinstance(estimate, GeometryFit) else None
     t2 = time.perf_counter()
     method = task["method"]
     if method != "static" and rows and not isinstance(estimate, str):
         from bwim.api import identify
 
         try:
-            estimate = identify(event_problem(problem, found.vehicles), rec, method=method, **task["options"])
-            rows = _rows_from(estimate, found.vehicles)
+            estimate = identify(event_problem(problem, vehicles), rec, method=method, **task["options"])
+            rows = _rows_from(estimate, vehicles)
         except ValueError as exc:
-            rows, estimate = _failed_rows(found.vehicles, "weigh_failed"), str(exc)
+            rows, estimate = _failed_rows(vehicles, "weigh_failed"), str(exc)
     t3 = time.perf_counter()
     ev = task["event"]
     summary = {"event": ev["index"], "source": task["source"], "start_s": ev["start"], "end_s": ev["end"],
@@ -296,8 +336,22 @@ def weigh_event(task: dict) -> dict:
                               "spacings_m": list(v.spacings_m), "axle_loads_N": list(v.axle_loads_N),
                               "fit_residual": v.fit_residual} for v in found.vehicles],
                "dropped_peaks": found.dropped_peaks}
+    if fit is not None:
+        summary["geometry"] = fit.to_dict()
     if isinstance(estimate, str):
         summary["error"] = estimate
+    elif isinstance(estimate, GeometryFit):
+        rep = estimate.solver
+        summary.update({"solver": rep.name, "solver_status": rep.status, "solver_success": bool(rep.success),
+                        "iterations": rep.iterations, "solve_time_s": rep.time_s,
+                        "axle_weights_N": [float(w) for v in estimate.vehicles for w in v.axle_weights_N],
+                        "warnings": [w.to_dict() for v in estimate.vehicles for w in v.warnings]
+                        + [w.to_dict() for w in estimate.warnings]})
+        if task.get("plot") and estimate.fitted_moments is not None:
+            from bwim.plots import plot_fit
+
+            Path(task["plot"]).parent.mkdir(parents=True, exist_ok=True)
+            plot_fit(task["plot"], rec.t, rec.measured_moments, np.asarray(estimate.fitted_moments, dtype=float))
     elif estimate is not None:
         summary.update({"solver": estimate.solver, "solver_status": estimate.solver_status,
                         "solver_success": bool(estimate.solver_report.success),
@@ -313,6 +367,7 @@ def weigh_event(task: dict) -> dict:
             plot_fit(task["plot"], tt, on_times(rec.t, rec.measured_moments, tt),
                      np.asarray(estimate.fitted_moments, dtype=float))
     times = {"detection": t1 - t0, "geometry": t2 - t1, "method": t3 - t2}
+    summary["geometry_source"] = task.get("geometry", "nlp")
     summary["times_s"] = times
     return {"rows": rows, "summary": summary, "times_s": times, "index": ev["index"]}
 
@@ -340,7 +395,7 @@ def _check_columns(problem, source) -> None:
 
 def event_tasks(problem, source, method: str = "static", options: dict | None = None,
                 events_settings=None, chunk_rows: int = 50_000, plot_dir=None, first_event: int = 1,
-                stats: dict | None = None):
+                stats: dict | None = None, geometry: str = "nlp"):
     """The events of one record (a Record or a measurements file) as :func:`weigh_event` tasks,
     made one at a time while the record is read (bounded memory).  Event numbers start at
     ``first_event``; ``stats`` (a dict) receives ``events`` (the count), ``detection`` (the
@@ -366,14 +421,16 @@ def event_tasks(problem, source, method: str = "static", options: dict | None = 
         yield {"problem": problem, "t": rec.t, "z": rec.measured_moments, "noise_sigma": sigma,
                "event": {"index": index, "start": ev.start, "end": ev.end, "peak": ev.peak,
                          "sensors": ev.sensors},
-               "method": method, "options": dict(options or {}), "source": name,
+               "method": method, "options": dict(options or {}), "source": name, "geometry": geometry,
                "plot": (None if plot_dir is None else str(Path(plot_dir) / f"{index:04d}" / "fit.png"))}
 
 
-def check_method_options(problem, method: str, options: dict | None) -> None:
-    """Refuse an unknown method or an option that does not apply to it, before any work."""
+def check_method_options(problem, method: str, options: dict | None, geometry: str = "nlp") -> None:
+    """Refuse an unknown method or geometry, or an option that does not apply, before any work."""
     from bwim.estimators.settings import settings_class
 
+    if geometry not in GEOMETRIES:
+        raise ValueError(f"--geometry {geometry!r} is not one of {', '.join(GEOMETRIES)}")
     if method not in WEIGH_METHODS:
         raise ValueError(f"--method {method!r} is not one of {', '.join(WEIGH_METHODS)}")
     from dataclasses import fields
@@ -449,7 +506,7 @@ def number_rows(results, first_vehicle: int = 1):
 
 def weigh(problem, record, method: str = "static", progress=None, processes: int = 0,
           scheduler=None, events_settings=None, chunk_rows: int = 50_000, plot_dir=None,
-          **options) -> TrafficLog:
+          geometry: str = "nlp", **options) -> TrafficLog:
     """Find and weigh every vehicle of ``record`` (module docstring): a :class:`TrafficLog`.
 
     Parameters
@@ -464,18 +521,19 @@ def weigh(problem, record, method: str = "static", progress=None, processes: int
     processes : local worker processes (0: this process); scheduler : a Dask scheduler.
     events_settings : :class:`bwim.events.EventSettings`.
     plot_dir : if given, each event's ``NNNN/fit.png`` (measured against fitted moments).
+    geometry : "nlp" (default, the joint geometry-and-weight NLP) or "detection" (:data:`GEOMETRIES`).
     options : settings of the method (``influence_lines``, ``regularization``, ...).
 
     A record with a gap in time or a non-uniform step is refused naming the time
     (:func:`bwim.events.find_events`); gauge columns other than ``[sensors] positions``: one line.
     """
-    check_method_options(problem, method, options)
+    check_method_options(problem, method, options, geometry)
     notes = []
     if not problem.weighing_only:
         notes.append("the problem's vehicle table is ignored: the vehicles are found in the record")
     stats = {}
     tasks = event_tasks(problem, record, method, options, events_settings, chunk_rows, plot_dir,
-                        stats=stats)
+                        stats=stats, geometry=geometry)
     results = []
     first = next(tasks, None)                        # finds the events (stats) before any weighing
 
@@ -535,7 +593,7 @@ def _part_path(out: Path, file: Path) -> Path:
     return out / PARTS / f"{file.stem}-{digest}.json"
 
 
-def _fingerprint(problem, file: Path, method: str, options: dict) -> dict:
+def _fingerprint(problem, file: Path, method: str, options: dict, geometry: str = "nlp") -> dict:
     """What a file's result depends on: the file (size, modification time), the problem's
     contents, the method and its options."""
     import hashlib
@@ -543,7 +601,7 @@ def _fingerprint(problem, file: Path, method: str, options: dict) -> dict:
     st = file.stat()
     text = problem.source.read_bytes() if problem.source is not None and Path(problem.source).is_file() else repr(problem).encode()
     return {"file": str(file.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns,
-            "problem": hashlib.sha1(text).hexdigest(), "method": method,
+            "problem": hashlib.sha1(text).hexdigest(), "method": method, "geometry": geometry,
             "options": {k: str(v) for k, v in sorted(options.items())}}
 
 
@@ -560,7 +618,8 @@ class WeighRun:
 
 
 def weigh_files(problem, files, out, method: str = "static", processes: int = 0, scheduler=None,
-                plot: bool = False, progress=None, events_settings=None, say=None, **options) -> WeighRun:
+                plot: bool = False, progress=None, events_settings=None, say=None, geometry: str = "nlp",
+                **options) -> WeighRun:
     """Weigh every file of ``files`` into the folder ``out``, resumably: one log for all.
 
     Each file's events are weighed (:func:`weigh_event`) in this process, in ``processes`` local
@@ -576,7 +635,7 @@ def weigh_files(problem, files, out, method: str = "static", processes: int = 0,
 
     from bwim.studies.lock import locked
 
-    check_method_options(problem, method, options)
+    check_method_options(problem, method, options, geometry)
     files = [Path(f) for f in files]
     out = Path(out)
     (out / PARTS).mkdir(parents=True, exist_ok=True)
@@ -584,7 +643,7 @@ def weigh_files(problem, files, out, method: str = "static", processes: int = 0,
     with locked(out, name=LOCK, **({"say": say} if say else {})):
         parts, todo = {}, []
         for f in files:
-            fp = _fingerprint(problem, f, method, options)
+            fp = _fingerprint(problem, f, method, options, geometry)
             path = _part_path(out, f)
             if path.is_file():
                 try:
@@ -613,7 +672,8 @@ def weigh_files(problem, files, out, method: str = "static", processes: int = 0,
                 stats = {}
                 pending[f] = {"fp": fp, "path": path, "results": [], "stats": stats, "events": None}
                 gen = event_tasks(problem, f, method, options, events_settings,
-                                  plot_dir=(path.with_suffix("") if plot else None), stats=stats)
+                                  plot_dir=(path.with_suffix("") if plot else None), stats=stats,
+                                  geometry=geometry)
                 first = next(gen, None)
                 pending[f]["events"] = stats["events"]
                 found_total["events"] += stats["events"]

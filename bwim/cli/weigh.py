@@ -42,6 +42,9 @@ def add_parser(sub) -> None:
     p.add_argument("--method", default="static", choices=WEIGH_METHODS,
                    help="static: Method I on the found geometry (default); dp-usc, mhe, dp, lfm: "
                         "Method II on it")
+    p.add_argument("--geometry", default="nlp", choices=("nlp", "detection"),
+                   help="nlp: the joint geometry-and-weight NLP from the detection's estimate "
+                        "(default); detection: the detection's geometry as found")
     p.add_argument("--truth", default=None, help="vehicles.csv of the simulator, for the errors")
     p.add_argument("--plot", action="store_true", help="also fit.png per event")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port")
@@ -91,7 +94,7 @@ def run(args) -> int:
     options = estimator_options(args)
     if options.get("regularization") is not None and args.method in ("static",):
         raise ValueError(f"--lambda does not apply to --method {args.method}")
-    check_method_options(problem, args.method, options)
+    check_method_options(problem, args.method, options, args.geometry)
     files = measurement_files(args.measurements)
     truth = read_vehicles(args.truth) if args.truth else None
     if args.processes is not None and args.processes < 0:
@@ -105,7 +108,7 @@ def run(args) -> int:
     try:
         with interruptible():
             run_ = weigh_files(problem, files, out, method=args.method, processes=processes,
-                               scheduler=args.scheduler, plot=args.plot,
+                               scheduler=args.scheduler, plot=args.plot, geometry=args.geometry,
                                progress=Progress("weigh", final=True), **options)
     except KeyboardInterrupt:
         print(f"\nweigh: interrupted; the files finished so far are kept in {out / 'parts'}: run the "
