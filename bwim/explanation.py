@@ -554,7 +554,7 @@ def explain_geometry(problem, record, how="record", settings=None) -> Explanatio
     acc = " a [m/s^2]," if settings.acceleration else ""
     ex = Explanation(
         method="geometry",
-        title=f"bwim explain: the joint geometry-and-weight NLP (issue 13 item 4; Eq. 3.57 with unknown "
+        title=f"bwim explain: the joint geometry-and-weight NLP (Eq. 3.57 with unknown "
               f"geometry), {problem.source.name if problem.source else 'problem'}",
         record=f"{how}: {record.n_samples} samples at {record.sampling_rate:.4g} Hz, {record.n_sensors} "
                f"sensor(s); vehicles {found}: {', '.join(map(str, counts))} axle(s)",

@@ -1,4 +1,4 @@
-"""Weighing traffic: from a record of any length to a log of vehicles (issue 13, item 6).
+"""Weighing traffic: from a record of any length to a log of vehicles.
 
 :func:`weigh` takes a weighing problem (``[bridge]``, ``[sensors]``, ``[measurement]``; a vehicle
 table, if any, is ignored) and a record, and returns a :class:`TrafficLog`, one
@@ -748,15 +748,30 @@ def found_vehicle_problem(problem, record):
     ``[vehicle]`` table, :attr:`bwim.problem.Problem.geometry_from_record`) and the
     :class:`~bwim.axle_detection.DetectedVehicle`: the whole record is the event (a crossing's
     record: no baseline to remove), its axles, speed and spacings found by
-    :func:`bwim.axle_detection.detect_axles` as :func:`weigh` finds them; ``bwim identify`` then
-    weighs the record on it.  A ValueError in one line when the record holds no vehicle or more
-    than one."""
+    :func:`bwim.axle_detection.detect_axles` and refined by the joint geometry-and-weight NLP
+    (:func:`bwim.estimators.geometry.fit_geometry`) as :func:`weigh` finds them; ``bwim
+    identify`` then weighs the record on that geometry (a
+    :class:`~bwim.estimators.geometry.FittedVehicle`).  A ValueError in one line when the record
+    holds no vehicle or more than one, or the geometry fit fails."""
     from bwim.axle_detection import detect_axles
+    from bwim.estimators.geometry import fit_geometry
+    from bwim.influence import resolve
+    from bwim.record import Record
 
     _check_columns(problem, record)
-    vehicles = list(detect_axles((record.t, record.measured_moments), problem.bridge.span,
-                                 axle_detectors=problem.axle_detectors,
-                                 sensor_positions=problem.sensor_positions).vehicles)
+    x = tuple(float(p) for p in problem.sensor_positions)
+    detection = detect_axles((record.t, record.measured_moments), problem.bridge.span,
+                             axle_detectors=problem.axle_detectors, sensor_positions=x)
+    vehicles = list(detection.vehicles)
+    if len(vehicles) == 1:
+        event = Record(t=np.asarray(record.t, dtype=float),
+                       measured_moments=np.asarray(record.measured_moments, dtype=float), sensor_positions=x)
+        fit = fit_geometry(event, detection, resolve(problem, None))
+        if not fit.solver.success:
+            raise ValueError(f"identify: the [vehicle] table gives no geometry, and the geometry fit of the "
+                             f"record's vehicle failed ({fit.solver.status}): give speed, entry_time and "
+                             f"axle_spacings")
+        vehicles = list(fit.vehicles)
     if len(vehicles) != 1:
         what = "no vehicle" if not vehicles else f"{len(vehicles)} vehicles (entry times " + ", ".join(
             f"{v.entry_time_s:.3f}" for v in vehicles) + " s)"

@@ -1,4 +1,4 @@
-"""The FAD detection's errors over a grid (bwim.axle_detection, issue 13 item 3).
+"""The FAD detection's errors over a grid (bwim.axle_detection).
 
 For each vehicle of the library (two_axle, three_axle_rigid, three_s_two), speed (10, 20, 30
 m/s), road (smooth, ISO-A), noise (2 %, 5 %) and gauges (the quarter points alone; with axle

@@ -9,7 +9,7 @@ memory (the sum of the RSS of the ``bwim weigh`` process tree, sampled every 0.2
 the largest single process's from ``resource.getrusage(RUSAGE_CHILDREN)``), the time by stage
 (events / detection / geometry / method, summed over the events, from report.md; output = the
 rest of the wall time), the machine's load average before and after, and the COST 323 classes
-of the report.  Acceptance lines (issue 13): one hour (>= 300 vehicles) in <= 10 min on 2 cores,
+of the report.  Acceptance lines: one hour (>= 300 vehicles) in <= 10 min on 2 cores,
 peak memory < 1 GB and the same at 10 and 60 minutes, gross weight class A(5).
 
 Run:  python scripts/benchmark_weigh.py --minutes 10            # the 10-minute record only

@@ -1,6 +1,6 @@
 """The best linear-Gaussian estimator of the ISO-C reference crossing's loads: a bound for the LFM.
 
-Issue 14 asks the latent force model (``method = "lfm"``) for an ISO-C 10 m/s load error (Eq. 3.86)
+The acceptance line asks the latent force model (``method = "lfm"``) for an ISO-C 10 m/s load error (Eq. 3.86)
 of at most 0.35 of the constant baseline's (each axle's true static load held) on the reference
 crossing (problems/reference.toml, 200 Hz, 5 % noise; the records of scripts/lfm_reference.py).
 Given its hyperparameters the LFM is a linear smoother of the record, so the linear minimum-mean-

@@ -1,6 +1,6 @@
-"""How well can any regularisation do on the two-moving-forces benchmark?  (issue 4)
+"""How well can any regularisation do on the two-moving-forces benchmark?
 
-Issue 4 asks DP+USC to beat the constant baseline (each force's true static value held, 7.9 %
+The acceptance line asked DP+USC to beat the constant baseline (each force's true static value held, 7.9 %
 load error, Eq. 3.86) "by a clear margin" on ``problems/two_moving_forces.toml`` at 5 % noise.
 This script separates what the record allows from what zero-order Tikhonov (the chapter's
 Eq. 3.73, which DP+USC uses for the dynamic part) can extract, seed by seed:

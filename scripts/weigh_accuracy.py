@@ -1,4 +1,4 @@
-"""Acceptance grid of the joint geometry-and-weight NLP (issue 13 items 4-5).
+"""Acceptance grid of the joint geometry-and-weight NLP.
 
 For each vehicle of the library (two_axle, three_axle_rigid, three_s_two), speed (10, 20, 30 m/s),
 road (smooth, ISO-A, ISO-B), noise (2 %, 5 %) and gauges (the three quarter points; with axle

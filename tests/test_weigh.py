@@ -234,7 +234,8 @@ def test_identify_with_a_vehicle_table_without_geometry_finds_the_one_vehicle(da
     summary = json.loads((out / "summary.json").read_text())
     true = read_vehicles(data / "record" / "vehicles.csv")[0]
     assert summary["found_geometry"]["axles"] == 2
-    assert abs(summary["found_geometry"]["entry_time_s"] - true.entry_time) < 0.05
+    assert abs(summary["found_geometry"]["entry_time_s"] - true.entry_time) < 0.005   # the NLP's
+    assert abs(summary["found_geometry"]["speed_m_s"] / true.speed - 1) < 0.005
     assert abs(summary["gross_weight_N"] / true.gross_weight - 1) < 0.03
     code = cli.main(["identify", str(problem), "--measurements", str(quiet_record(data / "quiet3.csv")),
                      "--out", str(data / "ident_quiet")])

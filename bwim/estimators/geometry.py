@@ -1,5 +1,5 @@
 """The joint geometry-and-weight NLP: each vehicle's entry time, speed, axle spacings and axle
-weights fitted to one event's moments (issue 13 item 4; Method I with the geometry unknown).
+weights fitted to one event's moments (Method I with the geometry unknown).
 
 Model.  Axle ``i`` of a vehicle that enters (front axle at x = 0) at ``T`` with speed ``v`` and a
 constant acceleration ``a`` (a setting, default 0) is at
@@ -69,7 +69,7 @@ fit whose residual is above the noise (vibration) has correspondingly larger err
 ``condition`` is the largest |correlation| between two of its axle weights under that covariance
 (near 1: only their sum is determined, e.g. a tandem at the quarter points alone).
 
-Trust (issue 13 item 5): :data:`CODES`, each vehicle's :class:`~bwim.trust.ResultWarning` s with
+Trust: :data:`CODES`, each vehicle's :class:`~bwim.trust.ResultWarning` s with
 the thresholds below.  Units: SI (s, m, m/s, N, N m).
 """
 from __future__ import annotations
@@ -600,7 +600,7 @@ def _plausible(sol, vi, ev, settings) -> bool:
 def fit_geometry(record, detection, influence_lines, settings: GeometrySettings | None = None,
                  **options) -> GeometryFit:
     """Fit every vehicle of one event: entry time, speed, spacings and axle weights (module
-    docstring; issue 13 item 4).
+    docstring).
 
     Parameters
     ----------

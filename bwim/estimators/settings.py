@@ -517,7 +517,7 @@ GEOMETRY_WHITENINGS = ("ar2", "none")
 
 @dataclass(frozen=True)
 class GeometrySettings:
-    """The joint geometry-and-weight NLP (:mod:`bwim.estimators.geometry`, issue 13 item 4).
+    """The joint geometry-and-weight NLP (:mod:`bwim.estimators.geometry`).
 
     Attributes
     ----------
