@@ -9,13 +9,13 @@ table, if any, is ignored) and a record, and returns a :class:`TrafficLog`, one
    ``sigma_j``; each event's samples by :func:`bwim.events.event_records`.
 2. **Axles** (:func:`bwim.axle_detection.detect_axles`): per event, each vehicle's entry time,
    speed, axle count and spacings, with the ``[sensors] axle_detectors``.
-3. **Geometry step** (:func:`_geometry_step`): by default the joint geometry-and-weight NLP
+3. **Geometry step** (:func:`_geometry_step`): by default Method I (Eq. 3.58) on the
+   detection's geometry as found, each gauge's residual weighted by ``1/sigma_j^2`` (Eq. 3.55's
+   B, the maximum-likelihood weighting); ``geometry="nlp"``: the joint geometry-and-weight NLP
    (:func:`bwim.estimators.geometry.fit_geometry`): every vehicle's entry time, speed, spacings
-   and axle weights of the event fitted together from the detection's estimate, each gauge's
-   residual over its noise sigma (Eq. 3.55's B, the maximum-likelihood weighting), the axle
-   count by an information criterion, standard errors from the Gauss-Newton curvature;
-   ``geometry="detection"``: Method I (Eq. 3.58) on the detection's geometry as found, with
-   the same weighting.
+   and axle weights of the event fitted together from the detection's estimate, with the same
+   weighting, the axle count by an information criterion, standard errors from the Gauss-Newton
+   curvature (:data:`GEOMETRIES` says when to choose which).
 4. **Method** (``method`` other than "static"): :func:`bwim.identify` with that method (dp-usc,
    mhe, dp, lfm) on the event's geometry-only problem; its weights are the row's.
 
@@ -230,10 +230,20 @@ def _failed_rows(vehicles, code):
              "gross_weight_N": math.nan, "warnings": (code,)} for v in vehicles]
 
 
-GEOMETRIES = ("nlp", "detection")
-"""Where a row's geometry comes from: "nlp" (default: the joint geometry-and-weight NLP,
-:func:`bwim.estimators.geometry.fit_geometry`, started from the detection) or "detection" (the
-detection's geometry as found, weighed by Method I on it)."""
+GEOMETRIES = ("detection", "nlp")
+"""Where a row's geometry comes from: "detection" (default: the detection's geometry as found,
+weighed by Method I on it) or "nlp" (the joint geometry-and-weight NLP,
+:func:`bwim.estimators.geometry.fit_geometry`, started from the detection).
+
+Why the detection is the default, measured on the one-hour record of ``scripts/benchmark_weigh.py``
+(384 two-axle trucks, 2 processes): detection 79 s, peak memory 0.62 GB, gross weight COST 323
+A(5) (std 1.19 %), 332 of 379 axle counts right, 7 vehicles flagged; the NLP 266 s, 1.46 GB (its
+cached solvers), 359 counts right but gross B+(7) (std 2.52 %, max 32 %): where the detection
+joins two close vehicles into one, the NLP's axle-count choice fits one vehicle and drops the
+other's axles unflagged (its relative residual, 0.10 median on clean fits of rough roads, does not
+separate them).  On the bundled mixed-traffic record the NLP is the better (single axles B+(7)
+against B(10), axles of groups A(5) against worse than E(30)): choose it where vehicles are
+well separated."""
 
 
 def _nlp_rows(fit):
@@ -256,7 +266,7 @@ def _nlp_rows(fit):
 def _geometry_step(event_record, detection, lines, settings, problem=None):
     """The vehicles of one event on their geometry: ``(rows, vehicles, estimate)``.
 
-    ``settings["geometry"]`` "nlp" (default): the joint NLP
+    ``settings["geometry"]`` "nlp": the joint NLP
     (:func:`bwim.estimators.geometry.fit_geometry`: entry times, speeds, spacings and axle
     weights of the event's vehicles fitted together from the detection's estimate, each gauge's
     residual over its noise sigma, the axle count by BIC), its weights the rows'.  "detection":
@@ -272,7 +282,7 @@ def _geometry_step(event_record, detection, lines, settings, problem=None):
     vehicles = list(detection.vehicles)
     if not vehicles:
         return [], [], None
-    if settings.get("geometry", "nlp") == "nlp":
+    if settings.get("geometry", "detection") == "nlp":
         from bwim.estimators.geometry import fit_geometry
         from bwim.influence import resolve
 
@@ -313,7 +323,7 @@ def weigh_event(task: dict) -> dict:
     t1 = time.perf_counter()
     rows, vehicles, estimate = _geometry_step(
         rec, found, task["options"].get("influence_lines"),
-        {"noise_sigma": task["noise_sigma"], "geometry": task.get("geometry", "nlp")}, problem=problem)
+        {"noise_sigma": task["noise_sigma"], "geometry": task.get("geometry", "detection")}, problem=problem)
     from bwim.estimators.geometry import GeometryFit
 
     fit = estimate if isinstance(estimate, GeometryFit) else None
@@ -367,7 +377,7 @@ def weigh_event(task: dict) -> dict:
             plot_fit(task["plot"], tt, on_times(rec.t, rec.measured_moments, tt),
                      np.asarray(estimate.fitted_moments, dtype=float))
     times = {"detection": t1 - t0, "geometry": t2 - t1, "method": t3 - t2}
-    summary["geometry_source"] = task.get("geometry", "nlp")
+    summary["geometry_source"] = task.get("geometry", "detection")
     summary["times_s"] = times
     return {"rows": rows, "summary": summary, "times_s": times, "index": ev["index"]}
 
@@ -395,7 +405,7 @@ def _check_columns(problem, source) -> None:
 
 def event_tasks(problem, source, method: str = "static", options: dict | None = None,
                 events_settings=None, chunk_rows: int = 50_000, plot_dir=None, first_event: int = 1,
-                stats: dict | None = None, geometry: str = "nlp"):
+                stats: dict | None = None, geometry: str = "detection"):
     """The events of one record (a Record or a measurements file) as :func:`weigh_event` tasks,
     made one at a time while the record is read (bounded memory).  Event numbers start at
     ``first_event``; ``stats`` (a dict) receives ``events`` (the count), ``detection`` (the
@@ -425,7 +435,7 @@ def event_tasks(problem, source, method: str = "static", options: dict | None = 
                "plot": (None if plot_dir is None else str(Path(plot_dir) / f"{index:04d}" / "fit.png"))}
 
 
-def check_method_options(problem, method: str, options: dict | None, geometry: str = "nlp") -> None:
+def check_method_options(problem, method: str, options: dict | None, geometry: str = "detection") -> None:
     """Refuse an unknown method or geometry, or an option that does not apply, before any work."""
     from bwim.estimators.settings import settings_class
 
@@ -506,7 +516,7 @@ def number_rows(results, first_vehicle: int = 1):
 
 def weigh(problem, record, method: str = "static", progress=None, processes: int = 0,
           scheduler=None, events_settings=None, chunk_rows: int = 50_000, plot_dir=None,
-          geometry: str = "nlp", **options) -> TrafficLog:
+          geometry: str = "detection", **options) -> TrafficLog:
     """Find and weigh every vehicle of ``record`` (module docstring): a :class:`TrafficLog`.
 
     Parameters
@@ -521,7 +531,7 @@ def weigh(problem, record, method: str = "static", progress=None, processes: int
     processes : local worker processes (0: this process); scheduler : a Dask scheduler.
     events_settings : :class:`bwim.events.EventSettings`.
     plot_dir : if given, each event's ``NNNN/fit.png`` (measured against fitted moments).
-    geometry : "nlp" (default, the joint geometry-and-weight NLP) or "detection" (:data:`GEOMETRIES`).
+    geometry : "detection" (default) or "nlp" (the joint geometry-and-weight NLP; :data:`GEOMETRIES`).
     options : settings of the method (``influence_lines``, ``regularization``, ...).
 
     A record with a gap in time or a non-uniform step is refused naming the time
@@ -593,7 +603,7 @@ def _part_path(out: Path, file: Path) -> Path:
     return out / PARTS / f"{file.stem}-{digest}.json"
 
 
-def _fingerprint(problem, file: Path, method: str, options: dict, geometry: str = "nlp") -> dict:
+def _fingerprint(problem, file: Path, method: str, options: dict, geometry: str = "detection") -> dict:
     """What a file's result depends on: the file (size, modification time), the problem's
     contents, the method and its options."""
     import hashlib
@@ -618,7 +628,7 @@ class WeighRun:
 
 
 def weigh_files(problem, files, out, method: str = "static", processes: int = 0, scheduler=None,
-                plot: bool = False, progress=None, events_settings=None, say=None, geometry: str = "nlp",
+                plot: bool = False, progress=None, events_settings=None, say=None, geometry: str = "detection",
                 **options) -> WeighRun:
     """Weigh every file of ``files`` into the folder ``out``, resumably: one log for all.
 

@@ -244,7 +244,7 @@ def test_identify_with_a_vehicle_table_without_geometry_finds_the_one_vehicle(da
 
 
 def test_the_nlp_geometry_is_closer_to_the_truth_than_the_detections_and_carries_standard_errors(data):
-    """The default geometry step (the joint NLP) against the detection's geometry weighed as found:
+    """The joint NLP's geometry step against the detection's geometry weighed as found (default):
     both find the two vehicles; the NLP's speeds and entry times are no farther from the
     simulator's truth, and its rows carry the weights' standard errors (Gauss-Newton)."""
     import bwim
@@ -252,13 +252,14 @@ def test_the_nlp_geometry_is_closer_to_the_truth_than_the_detections_and_carries
     problem = load_problem(data / "weigh.toml")
     record = data / "record" / "measurements.csv"
     truth = read_vehicles(data / "record" / "vehicles.csv")
-    nlp = bwim.weigh(problem, record)
-    det = bwim.weigh(problem, record, geometry="detection")
+    nlp = bwim.weigh(problem, record, geometry="nlp")
+    det = bwim.weigh(problem, record)
     assert len(nlp.rows) == len(det.rows) == len(truth)
     for a, b, true in zip(nlp.rows, det.rows, truth):
         assert abs(a.speed_m_s - true.speed) <= abs(b.speed_m_s - true.speed) + 1e-3 * true.speed
         assert abs(a.entry_time_s - true.entry_time) <= abs(b.entry_time_s - true.entry_time) + 2e-3
         assert a.std_axle_weights_N is not None and all(s > 0 for s in a.std_axle_weights_N)
     assert all(s["geometry_source"] == "nlp" and s["geometry"]["solver"]["success"] for s in nlp.events)
-    with pytest.raises(ValueError, match="--geometry 'exact' is not one of nlp, detection"):
+    assert all(s["geometry_source"] == "detection" and "geometry" not in s for s in det.events)
+    with pytest.raises(ValueError, match="--geometry 'exact' is not one of detection, nlp"):
         bwim.weigh(problem, record, geometry="exact")

@@ -42,9 +42,10 @@ def add_parser(sub) -> None:
     p.add_argument("--method", default="static", choices=WEIGH_METHODS,
                    help="static: Method I on the found geometry (default); dp-usc, mhe, dp, lfm: "
                         "Method II on it")
-    p.add_argument("--geometry", default="nlp", choices=("nlp", "detection"),
-                   help="nlp: the joint geometry-and-weight NLP from the detection's estimate "
-                        "(default); detection: the detection's geometry as found")
+    p.add_argument("--geometry", default="detection", choices=("detection", "nlp"),
+                   help="detection: the detection's geometry as found (default); nlp: the joint "
+                        "geometry-and-weight NLP from the detection's estimate (better counts and "
+                        "speeds where vehicles are well apart)")
     p.add_argument("--truth", default=None, help="vehicles.csv of the simulator, for the errors")
     p.add_argument("--plot", action="store_true", help="also fit.png per event")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port")
