@@ -1,7 +1,7 @@
 """Run the README's first command (its ``bwim`` part) and every command of its tour.
 
 What a newcomer does after cloning: the README's first command (``pip install . && bwim
-simulate ... && bwim identify ...``: the ``bwim`` parts are run, the installation is the
+weigh ...``: the ``bwim`` parts are run, the installation is the
 environment's own), then, in order, every command of the ``bash`` blocks of the README's section
 "A tour", as written (``--plot`` where the README shows it, shell variables such as ``M=...``
 included).  They run in one bash shell (``set -euo pipefail``) in a temporary folder holding a copy

@@ -27,7 +27,7 @@ def test_one_marker_alone_is_an_error():
 def test_readme_keeps_its_set_up_commands_first_and_has_the_markers():
     lines = (ROOT / "README.md").read_text().splitlines()
     assert lines[0] == "# bwim — bridge weigh-in-motion on CasADi"
-    assert lines[3].startswith("python3 -m venv .venv && . .venv/bin/activate && pip install . && bwim simulate")
+    assert lines[3].startswith("python3 -m venv .venv && . .venv/bin/activate && pip install . && bwim weigh")
     assert lines[4].startswith("python3 -m venv .venv && . .venv/bin/activate && pip install '.[test]'")
     text = "\n".join(lines)
     assert text.count(readme_tables.START) == 1 and text.count(readme_tables.END) == 1

@@ -43,7 +43,8 @@ def test_readme_states_the_machine_with_its_timings():
 def test_readme_starts_with_install_and_main_job_then_install_tests_and_run_them():
     first, second = readme_tour.commands(readme_tour.code_blocks(README_TEXT)[0])[:2]
     assert first.startswith("python3 -m venv .venv && . .venv/bin/activate && pip install . && bwim ")
-    assert "problems/reference.toml" in first
+    # the main job is weighing traffic: the bundled record into its log
+    assert "bwim weigh problems/weigh.toml --measurements problems/data/traffic/measurements.csv" in first
     assert second.startswith("python3 -m venv .venv && . .venv/bin/activate && pip install '.[test]'")
     assert second.endswith("&& python -m pytest -q")
 
@@ -68,11 +69,13 @@ def test_no_install_hint_names_an_extra_of_an_uninstalled_package():
 # ---------------------------------------------------------------- the tour check finds the commands
 def test_tour_check_runs_the_first_commands_bwim_parts_then_every_tour_command_in_order():
     cmds = readme_tour.all_commands(README_TEXT)
-    assert cmds[:2] == ["bwim simulate problems/reference.toml --out out/",
+    assert cmds[:1] == ["bwim weigh problems/weigh.toml --measurements problems/data/traffic/measurements.csv "
+                        "--truth problems/data/traffic/vehicles.csv --out out/traffic/"]
+    tour = readme_tour.tour_commands(README_TEXT)
+    assert cmds[1:] == tour
+    assert tour[:2] == ["bwim simulate problems/reference.toml --out out/",
                         "bwim identify problems/reference.toml --measurements out/measurements.csv "
                         "--truth out/truth.csv --out out/weigh/"]
-    tour = readme_tour.tour_commands(README_TEXT)
-    assert cmds[2:] == tour
     subcommands = [c.split()[1] for c in tour if c.startswith("bwim ")]
     for needed in ("simulate", "identify", "study", "explain"):
         assert needed in subcommands
