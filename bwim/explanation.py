@@ -585,7 +585,7 @@ def explain_geometry(problem, record, how="record", settings=None) -> Explanatio
         notes=["nonconvex: the influence lines are evaluated at unknown positions; Ipopt runs from the "
                f"detection's estimate, {settings.starts} start(s) at the chosen counts",
                "the axle count of each vehicle: K - 1, K, K + 1 around the detection's, chosen by "
-               "BIC = m ln(E/m) + q ln(m)",
+               f"BIC = m ln(E/m) + c q ln(m), c = {settings.criterion_penalty:g} (1 is Schwarz's)",
                f"built once per (axle counts, {nb} samples, {k} gauges, {m} knots): the data are parameters"])
     ex.solver_function = fn
     return ex
