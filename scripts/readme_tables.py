@@ -46,6 +46,8 @@ SPEED_SCRIPTS = [
      "benchmark_mhe.py", ["--repeat", "3"], ["--repeat", "1", "--rates", "200"]),
     ("Method II with a learned load prior: LFM against DP+USC (reference crossing, 200 Hz, 5 % noise)",
      "lfm_reference.py", ["--seeds", "1", "2", "3"], ["--seeds", "1"]),
+    ("Weighing traffic: bwim weigh on 10 and 60 minutes of traffic (200 Hz, five gauges, 2 processes)",
+     "benchmark_weigh.py", ["--minutes", "10", "60"], ["--minutes", "10"]),
 ]
 
 
