@@ -263,3 +263,16 @@ def test_the_nlp_geometry_is_closer_to_the_truth_than_the_detections_and_carries
     assert all(s["geometry_source"] == "detection" and "geometry" not in s for s in det.events)
     with pytest.raises(ValueError, match="--geometry 'exact' is not one of detection, nlp"):
         bwim.weigh(problem, record, geometry="exact")
+
+
+def test_a_long_record_or_several_files_use_worker_processes_by_default(tmp_path):
+    import os
+
+    from bwim.cli.weigh import LARGE_RECORD_BYTES, default_processes
+
+    small, large = tmp_path / "small.csv", tmp_path / "large.csv"
+    small.write_text("t,M_1\n0,0\n")
+    with large.open("wb") as fh:                      # sparse: the size without the disk
+        fh.truncate(LARGE_RECORD_BYTES + 1)
+    assert default_processes([small]) == 0
+    assert default_processes([large]) == default_processes([small, small]) == (os.cpu_count() or 1)

@@ -28,6 +28,19 @@ from pathlib import Path
 import sys
 
 
+LARGE_RECORD_BYTES = 20_000_000
+"""A record file larger than this (about 6 minutes of five gauges at 200 Hz) is weighed by worker
+processes by default: starting them costs a few seconds, a long record's events then use every core."""
+
+
+def default_processes(files) -> int:
+    """Worker processes when ``--processes`` is not given: the CPU count for several files or one
+    over :data:`LARGE_RECORD_BYTES`, else 0 (this process)."""
+    if len(files) > 1 or any(Path(f).stat().st_size > LARGE_RECORD_BYTES for f in files):
+        return os.cpu_count() or 1
+    return 0
+
+
 def add_parser(sub) -> None:
     """The ``bwim weigh`` subcommand and its arguments."""
     from bwim.weighing import WEIGH_METHODS
@@ -50,8 +63,8 @@ def add_parser(sub) -> None:
     p.add_argument("--plot", action="store_true", help="also fit.png per event")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, tcp://host:port")
     p.add_argument("--processes", type=int, default=None,
-                   help="local worker processes (default: the CPU count for several files, 0 = this "
-                        "process for one)")
+                   help="local worker processes (default: the CPU count for several files or a "
+                        f"file over {LARGE_RECORD_BYTES // 10**6} MB, else 0 = this process)")
     p.add_argument("--influence-lines", default=None,
                    help="fe (default), closed-form or a CSV x, IL_1..IL_k")
     p.add_argument("--lambda", dest="regularization", default=None, help="Method II: lambda or a rule")
@@ -100,8 +113,7 @@ def run(args) -> int:
     truth = read_vehicles(args.truth) if args.truth else None
     if args.processes is not None and args.processes < 0:
         raise ValueError(f"--processes must be a non-negative integer, got {args.processes}")
-    processes = args.processes if args.processes is not None else (
-        (os.cpu_count() or 1) if len(files) > 1 else 0)
+    processes = args.processes if args.processes is not None else default_processes(files)
     out = Path(args.out)
     if not problem.weighing_only:
         print(f"weigh: note: {Path(args.problem).name} has a vehicle table; it is ignored (the "
