@@ -668,9 +668,7 @@ def _vehicles(entries, source: Path | None) -> tuple[Passage, ...]:
         check_positive(f"{name}.speed", speed)
         entry_time = _take(e, name, "entry_time", 0.0, kind=float)
         if "file" in e:
-            path = Path(_take(e, name, "file"))
-            if not path.is_absolute() and source is not None:
-                path = source.parent / path
+            path = _vehicle_file(e, name, source)
             _no_leftovers(e, name)
             vehicle = load_vehicle(path)
         else:
@@ -682,13 +680,18 @@ def _vehicles(entries, source: Path | None) -> tuple[Passage, ...]:
 _POPULATION_KEYS = ("seed", "speed", "headway", "first_entry", "count", "vehicles")
 
 
+def _vehicle_file(e: dict, name: str, source: Path | None) -> Path:
+    """An entry's ``file``, relative to the problem file."""
+    path = Path(_take(e, name, "file"))
+    if not path.is_absolute() and source is not None:
+        path = source.parent / path
+    return path
+
+
 def _vehicle_at(e: dict, name: str, source: Path | None):
     """The vehicle model of a traffic entry: ``file`` (relative to the problem file) or inline."""
     if "file" in e:
-        path = Path(_take(e, name, "file"))
-        if not path.is_absolute() and source is not None:
-            path = source.parent / path
-        return load_vehicle(path)
+        return load_vehicle(_vehicle_file(e, name, source))
     return vehicle_from_dict(e, name)
 
 

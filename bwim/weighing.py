@@ -457,8 +457,6 @@ def run_tasks(tasks, on_result, processes: int = 0, scheduler=None) -> None:
     local worker processes (:func:`bwim.studies.workers.run_in_processes`, one BLAS thread each)
     or on a Dask cluster (``scheduler``: an address or a ``distributed.Client``; the tasks of the
     iterable are submitted in batches)."""
-    import os
-
     if scheduler is not None:
         from distributed import as_completed
 
@@ -486,18 +484,8 @@ def run_tasks(tasks, on_result, processes: int = 0, scheduler=None) -> None:
         return
     from bwim.studies.workers import run_in_processes
 
-    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-    for k in saved:
-        os.environ.setdefault(k, "1")
-    try:
-        run_in_processes(weigh_event, tasks, int(processes), on_result,
-                         describe=lambda t: f"event {t['event']['index']} of {t['source'] or 'the record'}")
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    run_in_processes(weigh_event, tasks, int(processes), on_result,
+                     describe=lambda t: f"event {t['event']['index']} of {t['source'] or 'the record'}")
 
 
 def number_rows(results, first_vehicle: int = 1):

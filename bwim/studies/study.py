@@ -687,17 +687,7 @@ def _execute_local(tasks, workers: int, on_rows):
         return
     from bwim.studies.workers import run_in_processes
 
-    saved = {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
-    for k in saved:
-        os.environ.setdefault(k, "1")   # one BLAS thread a worker: the workers fill the cores
-    try:
-        run_in_processes(run_scenario, tasks, workers, on_rows, describe=lambda t: f"scenario {t['scenario']}")
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    run_in_processes(run_scenario, tasks, workers, on_rows, describe=lambda t: f"scenario {t['scenario']}")
 
 
 def _connect(scheduler):

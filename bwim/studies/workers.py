@@ -141,8 +141,34 @@ def run_in_processes(fn, tasks, n: int, on_result, describe=str) -> None:
     An exception in ``fn`` is raised here (its traceback from the worker as the cause's text); a
     worker that dies is :class:`WorkerDied` naming ``describe(task)``, or KeyboardInterrupt if it
     was killed by SIGINT/SIGTERM (the run was interrupted from outside).  On any exception here,
-    KeyboardInterrupt included, the workers are terminated before it propagates.
+    KeyboardInterrupt included, the workers are terminated before it propagates.  The workers
+    run with one BLAS thread each (``OMP/OPENBLAS/MKL_NUM_THREADS`` = 1 where not set).
     """
+    with _one_blas_thread_per_worker():
+        _run_in_processes(fn, tasks, n, on_result, describe)
+
+
+BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@contextmanager
+def _one_blas_thread_per_worker():
+    """One BLAS thread a worker unless the environment says otherwise (the workers fill the
+    cores; spawned workers read these at start), the parent's environment restored after."""
+    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
+    for k in saved:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _run_in_processes(fn, tasks, n: int, on_result, describe) -> None:
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
