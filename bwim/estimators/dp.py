@@ -507,21 +507,33 @@ def evaluate_lambda_grid(model: StateSpaceModel, stages: Stages, moments, lams, 
     orthonormal constant loads, ``V_perp`` its complement): ``c`` is unpenalised, so with ``M``
     the projector off the columns of ``Phi B`` the problem in ``d`` is plain Tikhonov on
     ``M Phi V_perp`` and data ``M Z``, its influence trace ``n_axles`` more.  The same numbers as
-    :func:`evaluate_lambda` to round-off (``tests/test_dp.py``).  Larger problems: one
-    :func:`evaluate_lambda` (the DP) per lambda.
+    :func:`evaluate_lambda` to round-off (``tests/test_dp.py``).  Larger problems: the
+    tridiagonal reduction of ``Phi^T Phi`` (:class:`GramTikhonov`) while it fits in
+    :data:`GRAM_GRID_MAX_BYTES`, beyond that one :func:`evaluate_lambda` (the DP) per lambda.
 
     ``progress``: the message of :func:`bwim.progress.report` (None: silent).
     """
     lams = [float(v) for v in lams]
-    if stages.active.sum() > SPECTRAL_GRID_MAX_UNKNOWNS:
+    factors = grid_factorisation(stages, model.moment_scale, usc_fixed_point)
+    if factors is None:
         points = []
         for lam in lams:
             points.append(evaluate_lambda(model, stages, moments, lam, usc_fixed_point=usc_fixed_point, x0=x0))
             if progress:
                 report(len(points), len(lams), progress)
         return points
-    return SpectralTikhonov(stages, model.moment_scale, usc_fixed_point).points(model, moments, lams, x0=x0,
-                                                                                 progress=progress)
+    return factors.points(model, moments, lams, x0=x0, progress=progress)
+
+
+def grid_factorisation(stages: Stages, moment_scale: float, usc: bool):
+    """The factorisation that evaluates a lambda grid for this record: :class:`SpectralTikhonov`
+    up to :data:`SPECTRAL_GRID_MAX_UNKNOWNS` unknowns, :class:`GramTikhonov` while it fits in
+    :data:`GRAM_GRID_MAX_BYTES`, else None (the DP per lambda)."""
+    if stages.active.sum() <= SPECTRAL_GRID_MAX_UNKNOWNS:
+        return SpectralTikhonov(stages, moment_scale, usc)
+    if _gram_bytes(stages) <= GRAM_GRID_MAX_BYTES:
+        return GramTikhonov(stages, moment_scale, usc)
+    return None
 
 
 class SpectralTikhonov:
@@ -698,6 +710,200 @@ class _SpectralSolve:
         else:
             P = spec.Vt.T @ (self._filter[:, None] * spec._coefficients(Y)[0])
         fitted = (spec.Phi @ P) * self.g
+        out = []
+        for i in range(P.shape[1]):
+            loads = np.full(st.active.shape, np.nan)
+            loads[st.active] = P[:, i]
+            out.append((loads, fitted[:, i].reshape(st.n_stages, st.n_outputs), None))
+        return out
+
+
+GRAM_GRID_MAX_BYTES = 6e8
+"""Above :data:`SPECTRAL_GRID_MAX_UNKNOWNS`, :func:`evaluate_lambda_grid` takes the Gram path
+(:class:`GramTikhonov`) while the stacked system and its Gram matrix fit in this many bytes
+(``8 (n_z n_u + n_u^2)``; the reference record at 1 kHz, 5142 x 3000, needs 0.2 GB), and the DP
+per lambda beyond."""
+
+
+def _gram_bytes(stages: Stages) -> float:
+    n_u = float(stages.active.sum())
+    return 8.0 * (stages.n_stages * stages.n_outputs * n_u + n_u * n_u)
+
+
+def _causal_gram(Phi, stages: Stages, blocks: int = 8) -> np.ndarray:
+    """``Phi^T Phi`` (lower triangle, Fortran order) using that a load acts only after it is applied.
+
+    The columns of sample ``l`` are zero in the rows of samples before ``l`` (causality), so with
+    the columns cut into ``blocks`` runs of samples, the block ``(a, b)`` (``a`` no later than
+    ``b``) needs only the rows from ``b``'s first sample on: about half the flops of one ``dsyrk``
+    over the whole system on the reference records.
+    """
+    k = stages.n_outputs
+    ls = np.nonzero(stages.active)[0]                           # sample of each column (sample-major)
+    n_u = ls.size
+    cuts = np.unique(np.linspace(0, n_u, blocks + 1).astype(int))
+    # a cut inside one sample's columns would put that sample in two blocks; move it to the sample's start
+    cuts = np.unique([0] + [int(np.searchsorted(ls, ls[c], side="left")) for c in cuts[1:-1]] + [n_u])
+    gram = np.zeros((n_u, n_u), order="F")
+    for bi in range(len(cuts) - 1):
+        b0, b1 = cuts[bi], cuts[bi + 1]
+        r0 = int(ls[b0]) * k                                    # first row where block b can be nonzero
+        Pb = Phi[r0:, b0:b1]
+        # Phi.T is Fortran-ordered: dsyrk forms the diagonal block without a copy
+        gram[b0:b1, b0:b1] = scipy.linalg.blas.dsyrk(1.0, np.asfortranarray(Pb.T), lower=1)
+        if b0 > 0:
+            gram[b0:b1, :b0] = Pb.T @ Phi[r0:, :b0]
+    return gram
+
+
+class GramTikhonov:
+    """The lambda grid from one tridiagonal reduction of the Gram matrix ``Phi^T Phi``.
+
+    ``Phi^T Phi = Q T Q^T`` (LAPACK's ``dsytrd``; ``T`` tridiagonal, ``Q`` kept as its
+    reflectors) turns every lambda's solve ``(Phi^T Phi + rho I)^-1`` into a tridiagonal solve
+    (``dptsv``, O(n_u)) in the basis of ``Q``, and the trace ``tr A = sum mu_i / (mu_i + rho)``
+    comes from the eigenvalues ``mu`` of ``T``.  With ``b = Phi^T Z``, ``e = Q^T b`` and
+    ``w = (T + rho I)^-1 e`` (so ``P = Q w``, Eq. 3.74's minimiser)::
+
+        ||P||^2 = ||w||^2,     ||Z - Phi P||^2 = ||Z||^2 - e^T w - rho ||w||^2
+
+    USC's fixed point ``P_f = (Phi^T Phi + rho (I - B B^T))^-1 Phi^T Z`` (``B`` the orthonormal
+    constant loads) by Woodbury with ``C = Q^T B``, ``Y = (T + rho I)^-1 C``,
+    ``W = I - rho C^T Y``, ``c = W^-1 Y^T e``: ``w_f = w + rho Y c``, the residual
+    ``||r||^2 - 2 rho^2 c^T Y^T w + rho^2 c^T (Y^T T Y) c``, the trace
+    ``tr A + rho tr(W^-1 Y^T T Y)`` and the seminorm ``||w_f - C C^T w_f||`` (the same
+    formulas as :func:`evaluate_lambda`'s, in another basis).
+
+    The cost is forming ``Phi^T Phi`` (``dsyrk``) and reducing it, ~``n_z n_u^2 + 4/3 n_u^3``
+    flop once, against the DP's ``O(N n^2)`` Riccati and trace passes for each of the grid's
+    lambdas.  Forming the Gram matrix squares the conditioning: its small eigenvalues carry an
+    absolute error of ~``eps ||Phi||^2``, which is ``eps ||Phi||^2 / rho`` relative in the filter
+    factors; measured on the reference record at 1 kHz the grid's numbers agree with the DP's to
+    ~1e-9 and better at every lambda of the default grid (``tests/test_dp.py``), and the choice
+    of lambda is the same.  :meth:`solver` solves at one rho from the same factors.
+    """
+
+    @single_threaded
+    def __init__(self, stages: Stages, moment_scale: float, usc: bool):
+        self.stages = stages
+        self.g = float(moment_scale)
+        self.usc = bool(usc)
+        act = stages.active
+        self.Phi = _stacked_by_impulse_responses(stages) / self.g
+        n_u = self.Phi.shape[1]
+        gram = _causal_gram(self.Phi, stages)
+        lwork = int(scipy.linalg.lapack.dsytrd_lwork(n_u, lower=1)[0])
+        c, d, e, tau, info = scipy.linalg.lapack.dsytrd(gram, lower=1, lwork=max(lwork, 1), overwrite_a=1)
+        if info != 0:
+            raise SolveError(f"Gram grid: the tridiagonal reduction failed (LAPACK info {info})", "lapack")
+        # Q = diag(1, Q') with Q' the QR-style reflectors stored below the subdiagonal (as dormtr uses them)
+        self._h, self._tau = c[1:, :-1], tau
+        self.d, self.e = d, e
+        self.mu = scipy.linalg.eigvalsh_tridiagonal(d, e)
+        self.n_static = 0
+        if usc:
+            self.n_static = a = act.shape[1]
+            basis = _constant_basis(act)
+            self.C = self._qt(np.stack([_flat(basis[:, :, i], act) for i in range(a)], axis=1))
+
+    def _apply(self, trans, X):
+        X = np.array(X, dtype=float, order="F")
+        if self._h.shape[0] == 0:
+            return X
+        sub = X[1:]
+        work = _ormqr("L", trans, self._h, self._tau, sub, -1)[1]
+        out, _, info = _ormqr("L", trans, self._h, self._tau, sub, max(int(work[0]), 1))
+        if info != 0:
+            raise SolveError(f"Gram grid: applying the reflectors failed (LAPACK info {info})", "lapack")
+        X[1:] = out
+        return X
+
+    def _qt(self, X):
+        """Q^T X."""
+        return self._apply("T", X)
+
+    def _q(self, X):
+        """Q X."""
+        return self._apply("N", X)
+
+    def _tri_solve(self, rho, B):
+        """(T + rho I)^-1 B."""
+        _, _, x, info = scipy.linalg.lapack.dptsv(self.d + rho, self.e, B)
+        if info != 0:
+            raise SolveError(f"Gram grid: T + rho I is not positive definite at rho = {rho:g} "
+                             f"(LAPACK info {info})", "not_pd")
+        return x
+
+    def points(self, model: StateSpaceModel, moments, lams, x0=None, progress: str | None = None):
+        """:class:`LambdaPoint` at every lambda (GCV, norms, traces in the basis of Q)."""
+        g, st = self.g, self.stages
+        z = np.asarray(moments, dtype=float)
+        if x0 is not None:
+            z = z - st.simulate(np.zeros(st.active.shape), x0=x0)[0]
+        z = z.reshape(-1) / g
+        zz = float(z @ z)
+        eq = self._qt(self.Phi.T @ z)
+        n_z = z.size
+        points = []
+        for lam in lams:
+            rho = model.load_penalty(lam) / g**2
+            w = self._tri_solve(rho, eq)
+            sol2 = float(w @ w)
+            res2 = zz - float(eq @ w) - rho * sol2
+            trace = float(np.sum(self.mu / (self.mu + rho)))
+            if self.usc:
+                C = self.C
+                Y = self._tri_solve(rho, C)
+                W = np.eye(self.n_static) - rho * (C.T @ Y)
+                W = 0.5 * (W + W.T)
+                YtTY = C.T @ Y - rho * (Y.T @ Y)            # Y^T T Y, as (T + rho I) Y = C
+                YtTY = 0.5 * (YtTY + YtTY.T)
+                coef = np.linalg.solve(W, Y.T @ eq)
+                res2 = res2 - 2 * rho * rho * float(coef @ (Y.T @ w)) + rho * rho * float(coef @ YtTY @ coef)
+                trace = trace + rho * float(np.trace(np.linalg.solve(W, YtTY)))
+                wf = w + rho * (Y @ coef)
+                dev = wf - C @ (C.T @ wf)                   # Q^T (I - B B^T) P_f: C has orthonormal columns
+                sol2 = float(dev @ dev)
+            res = math.sqrt(max(res2, 0.0)) * g
+            sol = math.sqrt(max(sol2, 0.0))
+            gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
+            points.append(LambdaPoint(float(lam), float(res), sol, trace, float(gcv)))
+            if progress:
+                report(len(points), len(lams), progress)
+        return points
+
+    def solver(self, rho: float) -> "_GramSolve":
+        """The plain Tikhonov solve at ``rho`` [m^2] from the same factors, with
+        :meth:`TikhonovDP.solve`'s signature (for a zero initial state)."""
+        return _GramSolve(self, rho)
+
+
+class _GramSolve:
+    """``(Phi^T Phi + rho I)^-1 Phi^T Z`` from :class:`GramTikhonov`'s factors (one rho)."""
+
+    def __init__(self, gram: GramTikhonov, rho: float):
+        if not (math.isfinite(rho) and rho > 0):
+            raise ValueError(f"rho (the load penalty) must be a positive number, got {rho!r}")
+        self.gram = gram
+        self.stages = gram.stages
+        self.g = gram.g
+        self.rho = float(rho)
+        self._rho = self.rho / self.g**2
+
+    @single_threaded
+    def solve(self, moments, reference=None, x0=None):
+        """As :meth:`TikhonovDP.solve` (``reference`` and ``x0`` not supported; states None)."""
+        if reference is not None or x0 is not None:
+            raise ValueError("the Gram solve takes no reference loads or initial state")
+        return self.solve_many([moments])[0]
+
+    @single_threaded
+    def solve_many(self, moments_list):
+        """:meth:`solve` for several moments (N, k) at once: a list of (loads, fitted, None)."""
+        gr, st = self.gram, self.stages
+        Y = np.stack([np.asarray(m, dtype=float).reshape(-1) for m in moments_list], axis=1) / self.g
+        P = gr._q(gr._tri_solve(self._rho, gr._qt(gr.Phi.T @ Y)))
+        fitted = (gr.Phi @ P) * self.g
         out = []
         for i in range(P.shape[1]):
             loads = np.full(st.active.shape, np.nan)
@@ -883,18 +1089,18 @@ def select_lambda(model: StateSpaceModel, stages: Stages, moments, settings: Met
 
 
 def _select_lambda(model, stages, moments, settings, usc_fixed_point):
-    """:func:`select_lambda` and the :class:`SpectralTikhonov` it used (None: the DP per lambda)."""
+    """:func:`select_lambda` and the factorisation it used (:func:`grid_factorisation`; None: the
+    DP per lambda)."""
     t0 = time.perf_counter()
     rule = settings.regularization
     if not isinstance(rule, str):
         return LambdaSelection(rule="given", chosen=float(rule), time_s=0.0), None
     grid = np.asarray(settings.lambda_grid, dtype=float)
     progress = f"{rule} over the lambda grid"
-    spectral = None
-    if stages.active.sum() > SPECTRAL_GRID_MAX_UNKNOWNS:
+    spectral = grid_factorisation(stages, model.moment_scale, usc_fixed_point)
+    if spectral is None:
         points = evaluate_lambda_grid(model, stages, moments, grid, usc_fixed_point, progress=progress)
     else:
-        spectral = SpectralTikhonov(stages, model.moment_scale, usc_fixed_point)
         points = spectral.points(model, moments, grid, progress=progress)
     if rule == "gcv":
         lam = points[int(np.argmin([p.gcv for p in points]))].lam
