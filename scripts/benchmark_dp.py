@@ -9,8 +9,8 @@ static correction on) it prints the median wall time over ``--repeat`` runs of
 * DP: the backward Riccati recursion and one solve at a fixed lambda (Eqs. 3.82-3.85),
 * DP+USC: the same plus Figure 3.7's iterations,
 * DP+USC with the lambda chosen by GCV over the default grid (25 lambdas), end to end
-  (``identify_dp``; the median of ``--repeat`` runs on the spectral path, one run above
-  ``SPECTRAL_GRID_MAX_UNKNOWNS``), against the previous path in the same run (one DP per
+  (``identify_dp``; the median of ``--repeat`` runs on the Gram path, one run above
+  ``GRAM_GRID_MAX_BYTES``), against the previous path in the same run (one DP per
   lambda by ``evaluate_lambda``, then Figure 3.7 recomputing steps 3-5 at every iteration),
   with the largest relative difference of the GCV values, norms and traces and of the loads,
 * the dense route: building the stacked system Phi (N k x N a) and solving the same
@@ -128,9 +128,9 @@ def main(argv=None):
 
         t_dp, loads_dp = median_time(run_dp, args.repeat)
         t_usc, loads_usc = median_time(run_usc, args.repeat)
-        # the spectral path (up to D.SPECTRAL_GRID_MAX_UNKNOWNS) is fast enough for a median; the DP
+        # the Gram path (up to D.GRAM_GRID_MAX_BYTES) is fast enough for a median; the DP
         # path (above) is timed once
-        gcv_repeat = args.repeat if st.active.sum() <= D.SPECTRAL_GRID_MAX_UNKNOWNS else 1
+        gcv_repeat = args.repeat if D._gram_bytes(st) <= D.GRAM_GRID_MAX_BYTES else 1
         t_gcv, est = median_time(lambda: D.identify_dp(problem, record, usc=True, regularization="gcv",
                                                        modes=modes, coordinates=coords), gcv_repeat)
         if args.no_previous:

@@ -148,6 +148,17 @@ def _diff_json(a, b, path="", floor=0.0) -> list[str]:
     return [] if _close(a, b, floor) else [f"{path}: {a!r} -> {b!r}"]
 
 
+def _number(cell: str):
+    """A CSV cell as a float (an empty cell, as a log leaves for a missing spacing, is NaN), or None
+    for text (a warnings column)."""
+    if cell == "":
+        return math.nan
+    try:
+        return float(cell)
+    except ValueError:
+        return None
+
+
 def _diff_csv(a: Path, b: Path) -> list[str]:
     ra = list(csv.reader(a.open()))
     rb = list(csv.reader(b.open()))
@@ -155,8 +166,15 @@ def _diff_csv(a: Path, b: Path) -> list[str]:
         return [f"header {ra[0]} -> {rb[0]}"]
     if len(ra) != len(rb):
         return [f"rows {len(ra)} -> {len(rb)}"]
-    fa = [[float(u) for u in row] for row in ra[1:]]
-    fb = [[float(v) for v in row] for row in rb[1:]]
+    texts = [f"row {i + 1} column {ra[0][c]!r}: {u!r} -> {v!r}"
+             for i, (row_a, row_b) in enumerate(zip(ra[1:], rb[1:]))
+             for c, (u, v) in enumerate(zip(row_a, row_b)) if _number(u) is None and u != v]
+    if texts:
+        return texts
+    fa = [[_number(u) for u in row] for row in ra[1:]]
+    fb = [[_number(v) for v in row] for row in rb[1:]]
+    if any(u is None for row in fa + fb for u in row):
+        return ["a text cell became a number or the other way round"]
     worst = 0.0
     for c in range(len(ra[0])):
         col_a, col_b = [row[c] for row in fa], [row[c] for row in fb]

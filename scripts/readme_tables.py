@@ -40,6 +40,9 @@ SPEED_SCRIPTS = [
      ["--repeats", "20"], ["--repeats", "5"]),
     ("Method II: DP and DP+USC against the dense solve (reference, ISO-A, 20 m/s, 200 Hz)",
      "benchmark_dp.py", ["--repeat", "5"], ["--repeat", "2", "--no-dense"]),
+    ("Method II: DP+USC with GCV at 1 kHz (reference, ISO-A, 20 m/s; 3000 unknown loads)",
+     "benchmark_dp.py", ["--rate", "1000", "--repeat", "3", "--no-dense"],
+     ["--rate", "1000", "--repeat", "1", "--no-dense", "--models", "modal"]),
     ("Forward model: bwim.simulate against a careful NumPy loop (reference problem)",
      "benchmark_forward.py", ["--repeats", "7"], ["--repeats", "5"]),
     ("Method II: the moving horizon's real-time factor with its defaults (reference, 200 Hz and 1 kHz)",
@@ -69,24 +72,36 @@ def speed_section(title: str, name: str, args: list[str]) -> str:
                       "```text", script_output(name, args), "```"])
 
 
-def replace_speed_section(text: str, name: str, section: str) -> str:
-    """``text`` with the speed table of ``scripts/<name>`` (from its title line to the end of its
-    code block, inside the markers) replaced by ``section``; nothing else changes.  A ValueError
-    if the README has no such table."""
+def replace_speed_section(text: str, title: str, name: str, section: str) -> str:
+    """``text`` with the speed table titled ``title`` (from its title line to the end of its code
+    block, inside the markers) replaced by ``section``; nothing else changes.  A table not yet in
+    the README goes after the last table of the same script ``scripts/<name>``.  A ValueError if
+    there is neither."""
     if START not in text or END not in text:
         raise ValueError(f"README.md lacks the markers {START} / {END}")
     head, rest = text.split(START, 1)
     block, tail = rest.split(END, 1)
     lines = block.split("\n")
-    starts = [i for i, line in enumerate(lines)
-              if line.startswith("**") and f"(`python scripts/{name} " in line]
-    if len(starts) != 1:
-        raise ValueError(f"README.md has {len(starts)} speed tables of scripts/{name}, needs one")
-    i = starts[0]
-    fence = [j for j in range(i + 1, len(lines)) if lines[j].startswith("```")]
-    if len(fence) < 2:
-        raise ValueError(f"README.md: the table of scripts/{name} has no closed code block")
-    lines[i:fence[1] + 1] = section.split("\n")
+
+    def table_end(i):
+        fence = [j for j in range(i + 1, len(lines)) if lines[j].startswith("```")]
+        if len(fence) < 2:
+            raise ValueError(f"README.md: the table at {lines[i][:60]!r} has no closed code block")
+        return fence[1]
+
+    starts = [i for i, line in enumerate(lines) if line.startswith(f"**{title}**")]
+    if len(starts) > 1:
+        raise ValueError(f"README.md has {len(starts)} speed tables titled {title!r}, needs one")
+    if starts:
+        i = starts[0]
+        lines[i:table_end(i) + 1] = section.split("\n")
+    else:
+        same = [i for i, line in enumerate(lines)
+                if line.startswith("**") and f"(`python scripts/{name} " in line]
+        if not same:
+            raise ValueError(f"README.md has no speed table of scripts/{name}")
+        end = table_end(same[-1])
+        lines[end + 1:end + 1] = [""] + section.split("\n")
     return f"{head}{START}{chr(10).join(lines)}{END}{tail}"
 
 
@@ -170,16 +185,16 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "readme"))
     ap.add_argument("--quick", action="store_true", help="fewer repeats (for a look, not the README)")
     ap.add_argument("--only", metavar="SCRIPT",
-                    help="rerun one speed table (e.g. benchmark_forward.py) and replace it alone")
+                    help="rerun the speed tables of one script (e.g. benchmark_forward.py) and replace them alone")
     args = ap.parse_args(argv)
     if args.only:
         found = [entry for entry in SPEED_SCRIPTS if entry[1] == args.only]
         if not found:
             ap.error(f"--only {args.only}: not one of {', '.join(e[1] for e in SPEED_SCRIPTS)}")
-        title, name, full, quick_args = found[0]
-        section = speed_section(title, name, quick_args if args.quick else full)
-        README.write_text(replace_speed_section(README.read_text(), name, section))
-        print(f"updated the scripts/{name} table of {README}")
+        for title, name, full, quick_args in found:
+            section = speed_section(title, name, quick_args if args.quick else full)
+            README.write_text(replace_speed_section(README.read_text(), title, name, section))
+            print(f"updated the scripts/{name} table {title!r} of {README}")
         return 0
     block = build_block(Path(args.study).resolve(), Path(args.out), args.quick)
     README.write_text(replace_between_markers(README.read_text(), block))

@@ -466,22 +466,6 @@ def test_harmonic_prior_covariance_matches_random_phase_draws():
 
 
 # ------------------------------------------------------------------ the grid at once
-@pytest.mark.parametrize("usc", [False, True], ids=["plain", "usc"])
-@pytest.mark.parametrize("offsets, coordinates", [((0.0, 3.0), "nodal"), ((0.0, 3.0, 5.5), "modal")])
-def test_lambda_grid_by_one_svd_equals_the_dp_at_each_lambda(usc, offsets, coordinates):
-    """evaluate_lambda_grid's spectral path gives evaluate_lambda's numbers (the DP, one lambda at a
-    time) over a grid spanning 1e-6 .. 1e2, and so the same GCV choice."""
-    model, st, z = small_case(offsets, coordinates=coordinates)
-    grid = np.logspace(-6, 2, 9)
-    assert st.active.sum() <= D.SPECTRAL_GRID_MAX_UNKNOWNS
-    fast = D.evaluate_lambda_grid(model, st, z, grid, usc_fixed_point=usc)
-    ref = [D.evaluate_lambda(model, st, z, lam, usc_fixed_point=usc) for lam in grid]
-    for f in ("residual_norm", "solution_norm", "trace", "gcv"):
-        np.testing.assert_allclose([getattr(p, f) for p in fast], [getattr(p, f) for p in ref], rtol=1e-9,
-                                   err_msg=f)
-    assert int(np.argmin([p.gcv for p in fast])) == int(np.argmin([p.gcv for p in ref]))
-
-
 def test_lambda_grid_with_an_initial_state_equals_the_dp():
     model, st, z = small_case((0.0, 3.0))
     x0 = 1e-3 * np.random.default_rng(3).standard_normal(st.n_states)
@@ -521,56 +505,6 @@ def test_usc_from_unit_responses_equals_the_iteration_as_drawn():
     np.testing.assert_allclose(fitted, ref_fit, rtol=1e-11, atol=1e-11 * np.abs(z).max())
 
 
-@pytest.mark.parametrize("usc", [False, True], ids=["plain", "usc"])
-@pytest.mark.parametrize("offsets, coordinates", [((0.0, 3.0), "nodal"), ((0.0, 3.0, 5.5), "modal")])
-def test_spectral_solve_equals_the_dp_and_the_dense_solution(usc, offsets, coordinates):
-    """The grid's factorisation solves plain Tikhonov at any rho (any moments) as the Riccati DP
-    does, and both as the dense normal equations (an independent formulation)."""
-    model, st, z = small_case(offsets, coordinates=coordinates)
-    spec = D.SpectralTikhonov(st, model.moment_scale, usc)
-    Phi = impulse_response_matrix(st)
-    other = st.simulate(np.where(st.active, 5e4, 0.0))[0]
-    for lam in (1e-3, 0.3, 1e2):
-        rho = model.load_penalty(lam)
-        dp, sp = D.TikhonovDP(st, rho, model.moment_scale), spec.solver(rho)
-        (a, fa, _), (b, fb, _) = dp.solve(z), sp.solve(z)
-        dense, _, _ = dense_tikhonov(Phi, z, rho, model.moment_scale)
-        scale = np.abs(dense).max()
-        np.testing.assert_allclose(b[st.active], a[st.active], atol=1e-9 * scale)
-        np.testing.assert_allclose(b[st.active], dense, atol=1e-9 * scale)
-        np.testing.assert_allclose(fb, fa, atol=1e-9 * np.abs(fa).max())
-        many = sp.solve_many([z, other])
-        np.testing.assert_allclose(many[0][0][st.active], b[st.active], atol=1e-11 * scale)
-        np.testing.assert_allclose(many[1][0][st.active], dp.solve(other)[0][st.active],
-                                   atol=1e-9 * np.abs(many[1][0][st.active]).max())
-
-
-@pytest.mark.parametrize("usc", [False, True], ids=["dp", "dp-usc"])
-def test_identify_dp_at_the_chosen_lambda_needs_no_riccati_and_equals_it(usc, monkeypatch):
-    """With lambda chosen on the spectral path, the estimate (loads, fit, USC iterations) comes from
-    the same factorisation and equals the DP path's (forced by a zero unknowns limit)."""
-    model, st, z = small_case((0.0, 3.0, 5.5))
-    prob = geometry_problem(SMALL, SENSORS, [3.0, 5.5], 15.0)
-    rec = Record(t=np.arange(100) * 0.01, measured_moments=z, sensor_positions=np.array(SENSORS))
-    grid = tuple(np.logspace(-4, 1, 7))
-    riccati = D.TikhonovDP
-
-    def no_riccati(*args, **kwargs):
-        raise AssertionError("the Riccati recursion ran on the spectral path")
-
-    monkeypatch.setattr(D, "TikhonovDP", no_riccati)
-    fast = D.identify_dp(prob, rec, usc=usc, regularization="gcv", lambda_grid=grid, load_position="start")
-    monkeypatch.setattr(D, "TikhonovDP", riccati)
-    monkeypatch.setattr(D, "SPECTRAL_GRID_MAX_UNKNOWNS", 0)
-    ref = D.identify_dp(prob, rec, usc=usc, regularization="gcv", lambda_grid=grid, load_position="start")
-    assert fast.lambda_selection.chosen == ref.lambda_selection.chosen
-    np.testing.assert_allclose(fast.lambda_selection.gcv, ref.lambda_selection.gcv, rtol=1e-9)
-    on = np.isfinite(ref.loads)
-    np.testing.assert_array_equal(np.isfinite(fast.loads), on)
-    np.testing.assert_allclose(fast.loads[on], ref.loads[on], atol=1e-9 * np.abs(ref.loads[on]).max())
-    np.testing.assert_allclose(fast.fitted_moments, ref.fitted_moments, atol=1e-9 * np.abs(z).max())
-    if usc:
-        assert fast.usc.iterations == ref.usc.iterations and fast.usc.converged
 
 
 # ------------------------------------------------------------------ the grid from the Gram matrix
@@ -584,18 +518,9 @@ def test_lambda_grid_by_the_gram_tridiagonal_equals_the_dp_at_each_lambda(usc, o
     fast = D.GramTikhonov(st, model.moment_scale, usc).points(model, z, grid)
     ref = [D.evaluate_lambda(model, st, z, lam, usc_fixed_point=usc) for lam in grid]
     for f in ("residual_norm", "solution_norm", "trace", "gcv"):
-        np.testing.assert_allclose([getattr(p, f) for p in fast], [getattr(p, f) for p in ref], rtol=1e-9,
+        np.testing.assert_allclose([getattr(p, f) for p in fast], [getattr(p, f) for p in ref], rtol=1e-10,
                                    err_msg=f)
     assert int(np.argmin([p.gcv for p in fast])) == int(np.argmin([p.gcv for p in ref]))
-
-
-def test_gram_grid_with_an_initial_state_equals_the_dp():
-    model, st, z = small_case((0.0, 3.0))
-    x0 = 1e-3 * np.random.default_rng(3).standard_normal(st.n_states)
-    grid = np.logspace(-4, 1, 5)
-    fast = D.GramTikhonov(st, model.moment_scale, True).points(model, z, grid, x0=x0)
-    ref = [D.evaluate_lambda(model, st, z, lam, usc_fixed_point=True, x0=x0) for lam in grid]
-    np.testing.assert_allclose([p.gcv for p in fast], [p.gcv for p in ref], rtol=1e-9)
 
 
 @pytest.mark.parametrize("blocks", [1, 3, 7, 50])
@@ -631,12 +556,9 @@ def test_gram_solve_equals_the_dp_and_the_dense_solution():
 
 
 def test_grid_factorisation_by_size(monkeypatch):
-    """SVD up to the unknowns limit, the Gram reduction while it fits in its byte limit, else None
-    (the DP per lambda)."""
+    """The Gram reduction while it fits in its byte limit, else None (the DP per lambda)."""
     model, st, _ = small_case((0.0, 3.0))
     g = model.moment_scale
-    assert isinstance(D.grid_factorisation(st, g, True), D.SpectralTikhonov)
-    monkeypatch.setattr(D, "SPECTRAL_GRID_MAX_UNKNOWNS", 0)
     assert isinstance(D.grid_factorisation(st, g, True), D.GramTikhonov)
     monkeypatch.setattr(D, "GRAM_GRID_MAX_BYTES", 0)
     assert D.grid_factorisation(st, g, True) is None
@@ -644,8 +566,8 @@ def test_grid_factorisation_by_size(monkeypatch):
 
 @pytest.mark.parametrize("usc", [False, True], ids=["dp", "dp-usc"])
 def test_identify_dp_on_the_gram_path_equals_the_dp_path(usc, monkeypatch):
-    """Above the SVD's limit the estimate comes from the Gram factorisation (no Riccati recursion)
-    and equals the DP path's: lambda, GCV values, loads, fit and USC iterations."""
+    """With lambda chosen on the Gram path, the estimate comes from the same factorisation (no
+    Riccati recursion) and equals the DP path's: lambda, GCV values, loads, fit and USC iterations."""
     model, st, z = small_case((0.0, 3.0, 5.5))
     prob = geometry_problem(SMALL, SENSORS, [3.0, 5.5], 15.0)
     rec = Record(t=np.arange(100) * 0.01, measured_moments=z, sensor_positions=np.array(SENSORS))
@@ -655,7 +577,6 @@ def test_identify_dp_on_the_gram_path_equals_the_dp_path(usc, monkeypatch):
     def no_riccati(*args, **kwargs):
         raise AssertionError("the Riccati recursion ran on the Gram path")
 
-    monkeypatch.setattr(D, "SPECTRAL_GRID_MAX_UNKNOWNS", 0)
     monkeypatch.setattr(D, "TikhonovDP", no_riccati)
     fast = D.identify_dp(prob, rec, usc=usc, regularization="gcv", lambda_grid=grid, load_position="start")
     monkeypatch.setattr(D, "TikhonovDP", riccati)

@@ -88,8 +88,9 @@ def test_the_lcurve_an_estimator_chose_on_is_the_one_plotted(tmp_path):
     solution = [p.solution_norm for p in points]
     curve = lambda_curve(est.lambda_selection)
     np.testing.assert_array_equal(curve["lambda"], grid)
-    np.testing.assert_allclose(curve["residual"], residual, rtol=1e-12)
-    np.testing.assert_allclose(curve["solution"], solution, rtol=1e-12)
+    # the grid's numbers come from the Gram factorisation: the DP's point by point to ~1e-11
+    np.testing.assert_allclose(curve["residual"], residual, rtol=1e-10)
+    np.testing.assert_allclose(curve["solution"], solution, rtol=1e-10)
     assert curve["selection"] == "lcurve"
     assert curve["chosen"] == D.lcurve_corner(grid, residual, solution)[0] == est.info["lambda"]
     paths = plot_estimate_extras(tmp_path, est)

@@ -37,14 +37,25 @@ def test_one_speed_table_is_replaced_alone():
     S, E = readme_tables.START, readme_tables.END
     text = (f"head\n{S}\n### Measured speed\n\n**A** (`python scripts/a.py --x`):\n\n```text\nold a\n```\n\n"
             f"**B** (`python scripts/b.py --y`):\n\n```text\nold b\n```\n{E}\ntail\n")
-    out = readme_tables.replace_speed_section(text, "b.py", "**B2** (`python scripts/b.py --z`):\n\n```text\nnew b\n```")
+    out = readme_tables.replace_speed_section(text, "B", "b.py", "**B** (`python scripts/b.py --z`):\n\n```text\nnew b\n```")
     assert out == text.replace("**B** (`python scripts/b.py --y`):\n\n```text\nold b\n```",
-                               "**B2** (`python scripts/b.py --z`):\n\n```text\nnew b\n```")
-    with pytest.raises(ValueError, match="0 speed tables of scripts/c.py"):
-        readme_tables.replace_speed_section(text, "c.py", "x")
+                               "**B** (`python scripts/b.py --z`):\n\n```text\nnew b\n```")
+    with pytest.raises(ValueError, match="no speed table of scripts/c.py"):
+        readme_tables.replace_speed_section(text, "C", "c.py", "x")
+
+
+def test_a_new_table_of_a_script_goes_after_its_last_table():
+    S, E = readme_tables.START, readme_tables.END
+    text = (f"head\n{S}\n**A** (`python scripts/a.py --x`):\n\n```text\nold a\n```\n\n"
+            f"**B** (`python scripts/b.py --y`):\n\n```text\nold b\n```\n{E}\ntail\n")
+    new = "**A2** (`python scripts/a.py --w`):\n\n```text\nnew a2\n```"
+    out = readme_tables.replace_speed_section(text, "A2", "a.py", new)
+    assert out == text.replace("old a\n```\n", "old a\n```\n\n" + new + "\n", 1)
+    assert readme_tables.replace_speed_section(out, "A2", "a.py", new) == out
 
 
 def test_the_readme_has_one_table_of_each_speed_script():
     text = (ROOT / "README.md").read_text()
-    for _, name, _, _ in readme_tables.SPEED_SCRIPTS:
-        assert readme_tables.replace_speed_section(text, name, "SECTION").count("SECTION") == 1
+    for title, name, _, _ in readme_tables.SPEED_SCRIPTS:
+        assert text.count(f"**{title}**") == 1, title
+        assert readme_tables.replace_speed_section(text, title, name, "SECTION").count("SECTION") == 1

@@ -483,33 +483,16 @@ def evaluate_lambda(model: StateSpaceModel, stages: Stages, moments, lam: float,
     return LambdaPoint(float(lam), float(res), sol, float(trace), float(gcv))
 
 
-SPECTRAL_GRID_MAX_UNKNOWNS = 2500
-"""Up to this many unknown loads :func:`evaluate_lambda_grid` evaluates the whole grid from one
-SVD of the stacked system.  The SVD's cost grows as the cube of the unknowns, the DP's as their
-number (``O(N n^2)`` a lambda).  Measured, DP+USC with GCV on the reference bridge (all modes, 25
-lambdas, quiet machine): 1200 unknowns (10 m/s, 200 Hz) 1.33 s against 16.3 s by the DP, 1499
-(8 m/s at 200 Hz; 20 m/s at 500 Hz) 2.5-2.8 s against 17-19 s; extrapolated by the cube, the two
-meet near 4000 (3000 unknowns at 1 kHz: ~21 s against ~35 s), and the stacked system of 2500
-unknowns holds ~75 MB."""
-
-
 @single_threaded
 def evaluate_lambda_grid(model: StateSpaceModel, stages: Stages, moments, lams, usc_fixed_point: bool,
                          x0=None, progress: str | None = None) -> list[LambdaPoint]:
     """:func:`evaluate_lambda` at every lambda of ``lams``, sharing what does not depend on lambda.
 
-    Up to :data:`SPECTRAL_GRID_MAX_UNKNOWNS` unknown loads: one SVD of the stacked system
-    ``Phi`` (:func:`stacked_system`, moments / g) makes every lambda cheap.  Plain Tikhonov:
-    ``Phi = U S V^T``, ``gamma = U^T Z``; then ``||Z - Z_hat||^2 = sum (rho gamma_i / (s_i^2 +
-    rho))^2 + ||(I - U U^T) Z||^2``, ``||P||^2 = sum (s_i gamma_i / (s_i^2 + rho))^2`` and
-    ``tr A = sum s_i^2 / (s_i^2 + rho)`` (Eq. 3.74's minimiser in the singular basis).  The USC
-    fixed point (the seminorm ``||(I - Pi) P||``) splits ``P = B c + V_perp d`` (``B`` the
-    orthonormal constant loads, ``V_perp`` its complement): ``c`` is unpenalised, so with ``M``
-    the projector off the columns of ``Phi B`` the problem in ``d`` is plain Tikhonov on
-    ``M Phi V_perp`` and data ``M Z``, its influence trace ``n_axles`` more.  The same numbers as
-    :func:`evaluate_lambda` to round-off (``tests/test_dp.py``).  Larger problems: the
-    tridiagonal reduction of ``Phi^T Phi`` (:class:`GramTikhonov`) while it fits in
-    :data:`GRAM_GRID_MAX_BYTES`, beyond that one :func:`evaluate_lambda` (the DP) per lambda.
+    While the stacked system ``Phi`` (:func:`stacked_system`, moments / g) and its Gram matrix fit
+    in :data:`GRAM_GRID_MAX_BYTES`: one tridiagonal reduction of ``Phi^T Phi``
+    (:class:`GramTikhonov`, which gives the formulas) makes every lambda an O(n_u) solve, the
+    same numbers as :func:`evaluate_lambda` to ~1e-10 (``tests/test_dp.py``).  Larger problems:
+    one :func:`evaluate_lambda` (the DP) per lambda.
 
     ``progress``: the message of :func:`bwim.progress.report` (None: silent).
     """
@@ -526,203 +509,17 @@ def evaluate_lambda_grid(model: StateSpaceModel, stages: Stages, moments, lams, 
 
 
 def grid_factorisation(stages: Stages, moment_scale: float, usc: bool):
-    """The factorisation that evaluates a lambda grid for this record: :class:`SpectralTikhonov`
-    up to :data:`SPECTRAL_GRID_MAX_UNKNOWNS` unknowns, :class:`GramTikhonov` while it fits in
-    :data:`GRAM_GRID_MAX_BYTES`, else None (the DP per lambda)."""
-    if stages.active.sum() <= SPECTRAL_GRID_MAX_UNKNOWNS:
-        return SpectralTikhonov(stages, moment_scale, usc)
+    """The factorisation that evaluates a lambda grid for this record: :class:`GramTikhonov` while
+    it fits in :data:`GRAM_GRID_MAX_BYTES`, else None (the DP per lambda)."""
     if _gram_bytes(stages) <= GRAM_GRID_MAX_BYTES:
         return GramTikhonov(stages, moment_scale, usc)
     return None
 
 
-class SpectralTikhonov:
-    """One factorisation of the stacked system for every lambda: the grid's numbers and the solves.
-
-    Built once per record (:func:`evaluate_lambda_grid` describes the factorisation): the SVD of
-    ``Phi`` (plain) or, for USC, ``Phi [B, V_perp] = [Q_B, U_s] [[R_B, C], [0, S V_s^T]]`` (``Phi B =
-    Q_B R_B``, ``C = Q_B^T Phi V_perp``, ``U_s S V_s^T`` the SVD of ``Phi V_perp`` off ``Q_B``).
-    :meth:`solver` gives, for one rho, the plain Tikhonov solve ``(Phi^T Phi + rho I)^-1 Phi^T Z``
-    of any moments from the same factors (Eq. 3.74's minimiser; for USC by eliminating the ``a``
-    constant-load coordinates, an ``a x a`` Woodbury system), so the estimate at the chosen lambda
-    (:func:`updated_static_component` with it) needs no Riccati recursion.
-    """
-
-    @single_threaded
-    def __init__(self, stages: Stages, moment_scale: float, usc: bool):
-        self.stages = stages
-        self.g = float(moment_scale)
-        self.usc = bool(usc)
-        act = stages.active
-        self.Phi = _stacked_by_impulse_responses(stages) / self.g
-        Phi = self.Phi
-        self.n_static = 0
-        if usc:
-            self.n_static = a = act.shape[1]
-            basis = _constant_basis(act)
-            B = np.stack([_flat(basis[:, :, i], act) for i in range(a)], axis=1)
-            # [B, V_perp] as a Householder reflectors: Phi [B, V_perp] costs O(n_z n_u a), not O(n_z n_u^2)
-            self._basis = _Reflectors(B)
-            PU = self._basis.right(Phi)
-            Qb, Rb = np.linalg.qr(PU[:, :a])
-            Cb = Qb.T @ PU[:, a:]
-            Phi = PU[:, a:] - Qb @ Cb
-            self.Qb, self.Rb, self.Cb = Qb, Rb, Cb
-        # SVD of the (tall) system through its QR: Phi = Q_r R, R = U_r S V^T, U_s = Q_r U_r
-        self._tall = Phi.shape[0] > Phi.shape[1]
-        if self._tall:
-            self._qr = _Reflectors(Phi)
-            R = np.triu(self._qr.h[:Phi.shape[1]])
-            self.Ur, self.s, self.Vt = np.linalg.svd(R)
-        else:
-            self.Ur, self.s, self.Vt = np.linalg.svd(Phi, full_matrices=False)
-
-    def _coefficients(self, y):
-        """``U_s^T y`` and ``||(I - U_s U_s^T) y||^2`` (the part of y outside the range), for y
-        (n_z,) or (n_z, r) (then the squared norms summed over the columns)."""
-        if self._tall:
-            c = self._qr.left_t(y)
-            m = self.Ur.shape[0]
-            gamma = self.Ur.T @ c[:m]
-            return gamma, float(np.sum(c[m:] ** 2) + np.sum((c[:m] - self.Ur @ gamma) ** 2))
-        gamma = self.Ur.T @ y
-        return gamma, float(np.sum((y - self.Ur @ gamma) ** 2))
-
-    def _reduced(self, z):
-        """The data (moments / g, stacked) as the grid's formulas see it: off ``Q_B`` for USC."""
-        if self.usc:
-            return z - self.Qb @ (self.Qb.T @ z)
-        return z
-
-    def points(self, model: StateSpaceModel, moments, lams, x0=None, progress: str | None = None):
-        """:class:`LambdaPoint` at every lambda (GCV, norms, traces from the singular values)."""
-        g, st = self.g, self.stages
-        z = np.asarray(moments, dtype=float)
-        if x0 is not None:
-            z = z - st.simulate(np.zeros(st.active.shape), x0=x0)[0]
-        z = self._reduced(z.reshape(-1) / g)
-        s = self.s
-        gamma, outside = self._coefficients(z)                 # outside: the part of Z no load can fit
-        s2 = s * s
-        n_z = z.size
-        points = []
-        for lam in lams:
-            rho = model.load_penalty(lam) / g**2
-            res = math.sqrt(float(np.sum((rho / (s2 + rho) * gamma) ** 2)) + outside) * g
-            sol = math.sqrt(float(np.sum((s / (s2 + rho) * gamma) ** 2)))
-            trace = self.n_static + float(np.sum(s2 / (s2 + rho)))
-            gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
-            points.append(LambdaPoint(float(lam), float(res), sol, trace, float(gcv)))
-            if progress:
-                report(len(points), len(lams), progress)
-        return points
-
-    def solver(self, rho: float) -> "_SpectralSolve":
-        """The plain Tikhonov solve at ``rho`` [m^2] (:meth:`StateSpaceModel.load_penalty`), with
-        :meth:`TikhonovDP.solve`'s signature (for a zero initial state)."""
-        return _SpectralSolve(self, rho)
-
-
-class _Reflectors:
-    """The orthogonal factor Q (m x m) of ``A = Q R`` as LAPACK's Householder reflectors (geqrf)."""
-
-    def __init__(self, A):
-        (self.h, self.tau), _ = scipy.linalg.qr(A, mode="raw")
-
-    def _apply(self, side, trans, C):
-        C = np.asarray(C, dtype=float)
-        C2 = C.reshape(C.shape[0], -1) if side == "L" else C
-        work = _ormqr(side, trans, self.h, self.tau, C2, -1)[1]
-        out, _, info = _ormqr(side, trans, self.h, self.tau, C2, max(int(work[0]), 1))
-        if info != 0:
-            raise SolveError(f"spectral grid: applying the reflectors failed (LAPACK info {info})", "lapack")
-        return out.reshape(C.shape)
-
-    def left(self, x):
-        """Q @ x."""
-        return self._apply("L", "N", x)
-
-    def left_t(self, x):
-        """Q^T @ x."""
-        return self._apply("L", "T", x)
-
-    def right(self, C):
-        """C @ Q."""
-        return self._apply("R", "N", C)
-
-
-class _SpectralSolve:
-    """``(Phi^T Phi + rho I)^-1 Phi^T Z`` from :class:`SpectralTikhonov`'s factors (one rho)."""
-
-    def __init__(self, spec: SpectralTikhonov, rho: float):
-        if not (math.isfinite(rho) and rho > 0):
-            raise ValueError(f"rho (the load penalty) must be a positive number, got {rho!r}")
-        self.spec = spec
-        self.stages = spec.stages
-        self.g = spec.g
-        self.rho = float(rho)
-        r = self._rho = self.rho / self.g**2
-        s, Vt = spec.s, spec.Vt
-        self._filter = s / (s * s + r)
-        if spec.usc:
-            # x2 (the V_perp coordinates) solves (M^T M + rho I + C^T K C) x2 = M^T y + C^T K w1 with
-            # M = U_s S V_s^T and K = rho (R_B R_B^T + rho I)^-1 (x1 eliminated); Woodbury in C.
-            a = spec.n_static
-            Rb, Cb = spec.Rb, spec.Cb
-            self._Kinv = (Rb @ Rb.T + r * np.eye(a)) / r
-            self._K = np.linalg.inv(self._Kinv)
-            self._null = Vt.shape[0] < Vt.shape[1]          # directions of x2 the data do not see
-            DC = self._dinv(Cb.T)                            # (m, a)
-            self._DC = DC
-            self._cap = np.linalg.cholesky(self._Kinv + Cb @ DC)
-            self._x1 = np.linalg.cholesky(Rb.T @ Rb + r * np.eye(a))
-
-    def _dinv(self, v):
-        """(M^T M + rho I)^-1 v: 1 / (s^2 + rho) on V_s, 1 / rho off it."""
-        Vt = self.spec.Vt
-        c = Vt @ v
-        denom = self.spec.s * self.spec.s + self._rho
-        out = Vt.T @ (c / denom.reshape((-1,) + (1,) * (c.ndim - 1)))
-        if self._null:
-            out = out + (v - Vt.T @ c) / self._rho
-        return out
-
-    @single_threaded
-    def solve(self, moments, reference=None, x0=None):
-        """As :meth:`TikhonovDP.solve` (``reference`` and ``x0`` not supported; states None)."""
-        if reference is not None or x0 is not None:
-            raise ValueError("the spectral solve takes no reference loads or initial state")
-        return self.solve_many([moments])[0]
-
-    @single_threaded
-    def solve_many(self, moments_list):
-        """:meth:`solve` for several moments (N, k) at once: a list of (loads, fitted, None)."""
-        spec, st = self.spec, self.stages
-        Y = np.stack([np.asarray(m, dtype=float).reshape(-1) for m in moments_list], axis=1) / self.g
-        if spec.usc:
-            w1 = spec.Qb.T @ Y
-            gamma = spec._coefficients(spec._reduced(Y))[0]
-            b = spec.Vt.T @ (spec.s[:, None] * gamma) + spec.Cb.T @ (self._K @ w1)
-            db = self._dinv(b)
-            x2 = db - self._DC @ scipy.linalg.cho_solve((self._cap, True), spec.Cb @ db)
-            x1 = scipy.linalg.cho_solve((self._x1, True), spec.Rb.T @ (w1 - spec.Cb @ x2))
-            P = spec._basis.left(np.vstack([x1, x2]))
-        else:
-            P = spec.Vt.T @ (self._filter[:, None] * spec._coefficients(Y)[0])
-        fitted = (spec.Phi @ P) * self.g
-        out = []
-        for i in range(P.shape[1]):
-            loads = np.full(st.active.shape, np.nan)
-            loads[st.active] = P[:, i]
-            out.append((loads, fitted[:, i].reshape(st.n_stages, st.n_outputs), None))
-        return out
-
-
 GRAM_GRID_MAX_BYTES = 6e8
-"""Above :data:`SPECTRAL_GRID_MAX_UNKNOWNS`, :func:`evaluate_lambda_grid` takes the Gram path
-(:class:`GramTikhonov`) while the stacked system and its Gram matrix fit in this many bytes
-(``8 (n_z n_u + n_u^2)``; the reference record at 1 kHz, 5142 x 3000, needs 0.2 GB), and the DP
-per lambda beyond."""
+""":func:`evaluate_lambda_grid` takes the Gram path (:class:`GramTikhonov`) while the stacked
+system and its Gram matrix fit in this many bytes (``8 (n_z n_u + n_u^2)``; the reference record
+at 1 kHz, 5142 x 3000, needs 0.2 GB), and the DP per lambda beyond."""
 
 
 def _gram_bytes(stages: Stages) -> float:
@@ -761,26 +558,21 @@ class GramTikhonov:
 
     ``Phi^T Phi = Q T Q^T`` (LAPACK's ``dsytrd``; ``T`` tridiagonal, ``Q`` kept as its
     reflectors) turns every lambda's solve ``(Phi^T Phi + rho I)^-1`` into a tridiagonal solve
-    (``dptsv``, O(n_u)) in the basis of ``Q``, and the trace ``tr A = sum mu_i / (mu_i + rho)``
-    comes from the eigenvalues ``mu`` of ``T``.  With ``b = Phi^T Z``, ``e = Q^T b`` and
-    ``w = (T + rho I)^-1 e`` (so ``P = Q w``, Eq. 3.74's minimiser)::
+    (``dptsv``, O(n_u)) in the basis of ``Q`` (Eq. 3.74's minimiser ``P = Q (T + rho I)^-1 Q^T
+    Phi^T Z``), and the trace ``tr A = sum mu_i / (mu_i + rho)`` comes from the eigenvalues
+    ``mu`` of ``T``.  USC's fixed point ``P_f = (Phi^T Phi + rho (I - B B^T))^-1 Phi^T Z`` (``B``
+    the orthonormal constant loads, ``C = Q^T B``) by Woodbury: ``Y = (T + rho I)^-1 C``,
+    ``W = I - rho C^T Y``; its trace ``tr A + rho tr(W^-1 Y^T T Y)``, as in
+    :func:`evaluate_lambda`.
 
-        ||P||^2 = ||w||^2,     ||Z - Phi P||^2 = ||Z||^2 - e^T w - rho ||w||^2
-
-    USC's fixed point ``P_f = (Phi^T Phi + rho (I - B B^T))^-1 Phi^T Z`` (``B`` the orthonormal
-    constant loads) by Woodbury with ``C = Q^T B``, ``Y = (T + rho I)^-1 C``,
-    ``W = I - rho C^T Y``, ``c = W^-1 Y^T e``: ``w_f = w + rho Y c``, the residual
-    ``||r||^2 - 2 rho^2 c^T Y^T w + rho^2 c^T (Y^T T Y) c``, the trace
-    ``tr A + rho tr(W^-1 Y^T T Y)`` and the seminorm ``||w_f - C C^T w_f||`` (the same
-    formulas as :func:`evaluate_lambda`'s, in another basis).
-
-    The cost is forming ``Phi^T Phi`` (``dsyrk``) and reducing it, ~``n_z n_u^2 + 4/3 n_u^3``
-    flop once, against the DP's ``O(N n^2)`` Riccati and trace passes for each of the grid's
-    lambdas.  Forming the Gram matrix squares the conditioning: its small eigenvalues carry an
-    absolute error of ~``eps ||Phi||^2``, which is ``eps ||Phi||^2 / rho`` relative in the filter
-    factors; measured on the reference record at 1 kHz the grid's numbers agree with the DP's to
-    ~1e-9 and better at every lambda of the default grid (``tests/test_dp.py``), and the choice
-    of lambda is the same.  :meth:`solver` solves at one rho from the same factors.
+    Forming the Gram matrix squares the conditioning (its rounding is ``eps ||Phi||^2``), so each
+    minimiser gets one step of iterative refinement against the system applied through ``Phi``
+    (:meth:`refined`), and the residual is computed as ``Z - Phi P``, not from the normal
+    equations (which cancel); the grid's numbers then agree with the DP's to ~1e-10 at every
+    lambda of the default grid (``tests/test_dp.py``).  The cost is forming ``Phi^T Phi`` (by
+    causal blocks, :func:`_causal_gram`) and reducing it, ~``n_z n_u^2 / 2 + 4/3 n_u^3`` flop
+    once, against the DP's Riccati and trace passes (``O(N n^2)`` each) for every lambda of the
+    grid.  :meth:`solver` solves at one rho from the same factors.
     """
 
     @single_threaded
@@ -834,40 +626,66 @@ class GramTikhonov:
                              f"(LAPACK info {info})", "not_pd")
         return x
 
+    def _solve_q(self, rho, X):
+        """``(T + rho I)^-1 X``, or for USC ``(T + rho (I - C C^T))^-1 X`` by Woodbury (the basis of Q)."""
+        Y0 = self._tri_solve(rho, X)
+        if not self.usc:
+            return Y0
+        Y = self._tri_solve(rho, self.C)
+        W = np.eye(self.n_static) - rho * (self.C.T @ Y)
+        return Y0 + rho * (Y @ np.linalg.solve(0.5 * (W + W.T), self.C.T @ Y0))
+
+    def _dev_q(self, Xq):
+        """``(I - C C^T) X`` in the basis of Q (C has orthonormal columns)."""
+        return Xq - self.C @ (self.C.T @ Xq)
+
+    def refined(self, rhos, B):
+        """The minimisers (n_u x r) for the normal equations' right-hand sides ``B = Phi^T Z``, one
+        rho a column, by the factors and one step of iterative refinement against the system
+        applied through ``Phi`` (not the Gram matrix, whose rounding is ``eps ||Phi||^2``), so
+        that the residuals and seminorms have the DP's accuracy.  Returns ``P`` and ``Q^T P``."""
+        Bq = self._qt(B)
+        Pq = np.column_stack([self._solve_q(r, Bq[:, i]) for i, r in enumerate(rhos)])
+        P = self._q(Pq)
+        penalty_q = (self._dev_q(Pq) if self.usc else Pq) * rhos[None, :]
+        Gq = self._qt(B - self.Phi.T @ (self.Phi @ P)) - penalty_q
+        Pq = Pq + np.column_stack([self._solve_q(r, Gq[:, i]) for i, r in enumerate(rhos)])
+        return self._q(Pq), Pq
+
+    def plain(self, rho, B):
+        """``(Phi^T Phi + rho I)^-1 B`` (n_u x r), refined once like :meth:`refined` (the plain
+        Tikhonov solve, also for USC's steps)."""
+        P = self._q(self._tri_solve(rho, self._qt(B)))
+        G = B - self.Phi.T @ (self.Phi @ P) - rho * P
+        return P + self._q(self._tri_solve(rho, self._qt(G)))
+
     def points(self, model: StateSpaceModel, moments, lams, x0=None, progress: str | None = None):
-        """:class:`LambdaPoint` at every lambda (GCV, norms, traces in the basis of Q)."""
+        """:class:`LambdaPoint` at every lambda: the traces from the eigenvalues of T, the norms from
+        the refined minimisers (:meth:`refined`), the residuals computed as ``Z - Phi P``."""
         g, st = self.g, self.stages
         z = np.asarray(moments, dtype=float)
         if x0 is not None:
             z = z - st.simulate(np.zeros(st.active.shape), x0=x0)[0]
         z = z.reshape(-1) / g
-        zz = float(z @ z)
-        eq = self._qt(self.Phi.T @ z)
         n_z = z.size
+        rhos = np.array([model.load_penalty(lam) / g**2 for lam in lams])
+        b = self.Phi.T @ z
+        P, Pq = self.refined(rhos, np.repeat(b[:, None], rhos.size, axis=1))
+        R = z[:, None] - self.Phi @ P
+        dev = self._dev_q(Pq) if self.usc else P
         points = []
-        for lam in lams:
-            rho = model.load_penalty(lam) / g**2
-            w = self._tri_solve(rho, eq)
-            sol2 = float(w @ w)
-            res2 = zz - float(eq @ w) - rho * sol2
+        for i, (lam, rho) in enumerate(zip(lams, rhos)):
             trace = float(np.sum(self.mu / (self.mu + rho)))
             if self.usc:
-                C = self.C
-                Y = self._tri_solve(rho, C)
-                W = np.eye(self.n_static) - rho * (C.T @ Y)
-                W = 0.5 * (W + W.T)
-                YtTY = C.T @ Y - rho * (Y.T @ Y)            # Y^T T Y, as (T + rho I) Y = C
-                YtTY = 0.5 * (YtTY + YtTY.T)
-                coef = np.linalg.solve(W, Y.T @ eq)
-                res2 = res2 - 2 * rho * rho * float(coef @ (Y.T @ w)) + rho * rho * float(coef @ YtTY @ coef)
-                trace = trace + rho * float(np.trace(np.linalg.solve(W, YtTY)))
-                wf = w + rho * (Y @ coef)
-                dev = wf - C @ (C.T @ wf)                   # Q^T (I - B B^T) P_f: C has orthonormal columns
-                sol2 = float(dev @ dev)
-            res = math.sqrt(max(res2, 0.0)) * g
-            sol = math.sqrt(max(sol2, 0.0))
+                # tr A + rho tr(W^-1 Y^T T Y), Y = (T + rho I)^-1 C (evaluate_lambda's Woodbury term)
+                Y = self._tri_solve(rho, self.C)
+                W = np.eye(self.n_static) - rho * (self.C.T @ Y)
+                YtTY = self.C.T @ Y - rho * (Y.T @ Y)       # Y^T T Y, as (T + rho I) Y = C
+                trace += rho * float(np.trace(np.linalg.solve(0.5 * (W + W.T), 0.5 * (YtTY + YtTY.T))))
+            res = float(np.linalg.norm(R[:, i])) * g
+            sol = float(np.linalg.norm(dev[:, i]))
             gcv = n_z * (res / g) ** 2 / (n_z - trace) ** 2
-            points.append(LambdaPoint(float(lam), float(res), sol, trace, float(gcv)))
+            points.append(LambdaPoint(float(lam), res, sol, trace, float(gcv)))
             if progress:
                 report(len(points), len(lams), progress)
         return points
@@ -902,7 +720,7 @@ class _GramSolve:
         """:meth:`solve` for several moments (N, k) at once: a list of (loads, fitted, None)."""
         gr, st = self.gram, self.stages
         Y = np.stack([np.asarray(m, dtype=float).reshape(-1) for m in moments_list], axis=1) / self.g
-        P = gr._q(gr._tri_solve(self._rho, gr._qt(gr.Phi.T @ Y)))
+        P = gr.plain(self._rho, gr.Phi.T @ Y)
         fitted = (gr.Phi @ P) * self.g
         out = []
         for i in range(P.shape[1]):
@@ -1097,11 +915,11 @@ def _select_lambda(model, stages, moments, settings, usc_fixed_point):
         return LambdaSelection(rule="given", chosen=float(rule), time_s=0.0), None
     grid = np.asarray(settings.lambda_grid, dtype=float)
     progress = f"{rule} over the lambda grid"
-    spectral = grid_factorisation(stages, model.moment_scale, usc_fixed_point)
-    if spectral is None:
+    factors = grid_factorisation(stages, model.moment_scale, usc_fixed_point)
+    if factors is None:
         points = evaluate_lambda_grid(model, stages, moments, grid, usc_fixed_point, progress=progress)
     else:
-        points = spectral.points(model, moments, grid, progress=progress)
+        points = factors.points(model, moments, grid, progress=progress)
     if rule == "gcv":
         lam = points[int(np.argmin([p.gcv for p in points]))].lam
     else:
@@ -1110,16 +928,16 @@ def _select_lambda(model, stages, moments, settings, usc_fixed_point):
                            gcv=tuple(p.gcv for p in points),
                            residual_norms=tuple(p.residual_norm for p in points),
                            solution_norms=tuple(p.solution_norm for p in points),
-                           traces=tuple(p.trace for p in points), time_s=time.perf_counter() - t0), spectral
+                           traces=tuple(p.trace for p in points), time_s=time.perf_counter() - t0), factors
 
 
 @single_threaded
 def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None = None, **options) -> Estimate:
     """Identify time-varying axle loads by DP (and USC) from a record's measured moments.
 
-    When lambda is chosen over a grid on the spectral path (:func:`evaluate_lambda_grid`), the
-    solves at the chosen lambda use the grid's factorisation (:class:`SpectralTikhonov`; the same
-    minimiser), otherwise the Riccati recursion (:class:`TikhonovDP`).
+    When lambda is chosen over a grid by a factorisation (:func:`evaluate_lambda_grid`), the
+    solves at the chosen lambda use it too (:class:`GramTikhonov`; the same minimiser), otherwise
+    the Riccati recursion (:class:`TikhonovDP`).
 
     Parameters
     ----------
@@ -1176,13 +994,13 @@ def identify_dp(problem, record, usc: bool = True, settings: DPSettings | None =
     rm = record_model(problem, record, settings)
     model, stages, t, z = rm.model, rm.stages, rm.t, rm.z
     details = rm.info(settings)
-    selection, spectral = _select_lambda(model, stages, z, settings, usc_fixed_point=usc)
+    selection, factors = _select_lambda(model, stages, z, settings, usc_fixed_point=usc)
     lam = selection.chosen
 
     t_solve = time.perf_counter()
     rho = model.load_penalty(lam)
     # the grid's factorisation solves at the chosen lambda too (the same minimiser as the DP's)
-    dp = TikhonovDP(stages, rho, model.moment_scale) if spectral is None else spectral.solver(rho)
+    dp = TikhonovDP(stages, rho, model.moment_scale) if factors is None else factors.solver(rho)
     if not usc:
         loads, fitted, _ = dp.solve(z)
     iterations = 1
