@@ -93,6 +93,28 @@ stays within 0.1 %); a 20-sample delay, flagged, moves ~85 kN."""
 ENTRY_TIME_SEARCH_FRACTION = 0.5
 """The timing search covers +- this fraction of the time the event is on the bridge."""
 
+GEOMETRY_SPEED_RANGE = 0.15
+"""The speed search of :func:`geometry_offset` covers +- this fraction of the detected speed."""
+
+GEOMETRY_ENTRY_FRACTION = 0.1
+"""... and the entry time +- this fraction of the crossing time L / v."""
+
+GEOMETRY_RESIDUAL_RATIO = 0.88
+"""A vehicle of ``bwim weigh``'s default path (Method I on the detection's geometry) whose record
+:func:`geometry_offset` explains with a weighted residual sum of squares below this fraction of
+the detection's, once its speed and entry time are moved, is refitted at the moved geometry
+(:func:`bwim.weighing.check_geometry`).  Measured on the one-hour benchmark record
+(``scripts/benchmark_weigh.py``, 379 vehicles): the six vehicles with gross errors of 5.5-9.6 %
+(the slow vehicle of an event where a faster one follows it, detected 7-10 % slow) 0.34-0.83;
+every other vehicle 0.90 (gross -2.7 %) to 1.00, 99 % of them above 0.98."""
+
+LIGHT_AXLE_FRACTION = 0.5
+"""A vehicle's lightest axle below this fraction of its lighter neighbour's is tested as spurious
+(:func:`bwim.weighing.check_geometry`: refitted without it, compared by BIC)."""
+
+GEOMETRY_SCAN_SAMPLES = 400
+""":func:`geometry_offset` decimates the event to at most this many samples."""
+
 BOUND_TOLERANCE = 1e-6
 """A weight within this fraction of the bound's magnitude (at least 1 N) sits at the bound."""
 
@@ -114,6 +136,18 @@ CODES = ("weight_at_bound", "weight_not_finite", "weight_not_positive", "weight_
          "fit_residual", "no_signal", "lambda_at_grid_end", "criterion_not_finite", "sparse_record", "entry_time_mismatch",
          "lfm_fit_failed", "lfm_hyperparameter_at_bound")
 """Every warning code, in the order :func:`result_warnings` checks them."""
+
+WEIGH_CODES = ("geometry_uncertain",)
+"""Codes of ``bwim weigh``'s traffic log (besides :data:`CODES` and the joint NLP's
+:data:`bwim.estimators.geometry.CODES`):
+
+``geometry_uncertain``: the default path's check of the detection's geometry
+(:func:`bwim.weighing.check_geometry`) found the record explained clearly better at another
+speed and entry time (:data:`GEOMETRY_RESIDUAL_RATIO`), and the vehicle is weighed there, but no
+spurious axle explains the difference: its axles (count and spacings) were found at the wrong
+speed and are uncertain (measured: two-axle trucks detected with two axles 0.9-1.0 m apart
+instead of 4.26 m, gross 4.7-5.9 % light).  The gross weight is the better
+figure; the axle weights and spacings are uncertain."""
 
 
 @dataclass(frozen=True)
@@ -203,6 +237,65 @@ def arrival_offset(problem, record, influence_lines=None) -> tuple[float, float,
     rf = _relative_residuals(problem, t, z, il, fine)
     best = int(np.argmin(rf))
     return float(fine[best]), float(rf[best]), float(r[60])
+
+
+def _weighted_residuals(t, z, il, fixed, candidates) -> np.ndarray:
+    """Residual sum of squares of the unconstrained weighted fit ``Z/sigma ~ A N/sigma`` (Eq. 3.58
+    with B = diag(1/sigma_j^2) and no bounds) with the axles ``fixed`` (positions (n_t, n_f)) and
+    those of one vehicle at each candidate ``(entry_time, speed, offsets)`` of ``candidates``."""
+    k = z.shape[1]
+    b = z.T.ravel()
+    af = il(fixed.ravel()).reshape(t.size, fixed.shape[1], k).transpose(2, 0, 1).reshape(-1, fixed.shape[1]) \
+        if fixed.shape[1] else np.zeros((b.size, 0))
+    out = np.empty(len(candidates))
+    for c, (T, v, off) in enumerate(candidates):
+        x = v * (t[:, None] - T) - np.asarray(off)[None, :]
+        am = il(x.ravel()).reshape(t.size, x.shape[1], k).transpose(2, 0, 1).reshape(-1, x.shape[1])
+        a = np.hstack([af, am])
+        n_hat = np.linalg.lstsq(a, b, rcond=None)[0]
+        out[c] = float(np.sum((b - a @ n_hat) ** 2))
+    return out
+
+
+def geometry_offset(t, moments, sigma, influence_lines, vehicles, index: int,
+                    max_samples: int = GEOMETRY_SCAN_SAMPLES) -> tuple[float, float, float, float]:
+    """How much better the record is explained with vehicle ``index``'s speed and entry time moved:
+    ``(speed factor, entry shift [s], residual at the best, residual as given)``, weighted residual
+    sums of squares of Method I's unconstrained fit of the whole event (Eq. 3.58, B =
+    diag(1/sigma_j^2), every vehicle's axles; the others held), the record decimated to at most
+    ``max_samples`` samples.
+
+    The candidates: speed ``f v`` for ``f`` within :data:`GEOMETRY_SPEED_RANGE` and entry ``T +
+    dT`` within :data:`GEOMETRY_ENTRY_FRACTION` of the crossing time ``L / v``, the axles' time
+    gaps kept (the spacings scale with ``f``: the detection measures the axles' times, the
+    spacings are speed x time), on a 13 x 13 grid refined twice by 5 x 5 around its best point.
+    ``vehicles`` : ``(entry_time, speed, axle_offsets)`` of each vehicle of the event."""
+    t = np.asarray(t, dtype=float)
+    z = np.asarray(moments, dtype=float)
+    step = max(1, int(np.ceil(t.size / max_samples)))
+    t, z = t[::step], z[::step] / np.asarray(sigma, dtype=float)[None, :]
+    sig = np.asarray(sigma, dtype=float)
+    il = (lambda x: influence_lines(x) / sig)           # each gauge's column over its sigma
+    fixed = [v for i, v in enumerate(vehicles) if i != index]
+    xf = (np.hstack([v * (t[:, None] - T) - np.asarray(off)[None, :] for T, v, off in fixed])
+          if fixed else np.zeros((t.size, 0)))
+    T0, v0, off0 = vehicles[index]
+    off0 = np.asarray(off0, dtype=float)
+    span = float(influence_lines.extent[1])
+    df, dT = GEOMETRY_SPEED_RANGE, GEOMETRY_ENTRY_FRACTION * span / v0
+    given = _weighted_residuals(t, z, il, xf, [(T0, v0, off0)])[0]
+    cf, cT, hf, hT, n = 1.0, 0.0, df, dT, 13
+    best = given
+    for _ in range(3):
+        fs = cf + np.linspace(-hf, hf, n)
+        ts = cT + np.linspace(-hT, hT, n)
+        cand = [(T0 + s, v0 * f, off0 * f) for f in fs for s in ts]
+        r = _weighted_residuals(t, z, il, xf, cand)
+        i = int(np.argmin(r))
+        if r[i] < best:
+            best, cf, cT = float(r[i]), float(fs[i // n]), float(ts[i % n])
+        hf, hT, n = 2 * hf / (n - 1), 2 * hT / (n - 1), 5
+    return cf, cT, float(best), float(given)
 
 
 # ====================================================================== the checks

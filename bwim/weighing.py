@@ -299,7 +299,115 @@ def _geometry_step(event_record, detection, lines, settings, problem=None):
         estimate = identify(event_problem(problem, vehicles), event_record, method="static", **options)
     except ValueError as exc:
         return _failed_rows(vehicles, "weigh_failed"), vehicles, str(exc)
+    if settings.get("check_geometry", True):
+        checked = check_geometry(event_record, vehicles, estimate, sigma, lines, problem, options)
+        if checked is not None:
+            vehicles, estimate, flagged = checked
+            rows = _rows_from(estimate, vehicles)
+            for i in flagged:
+                rows[i]["warnings"] = tuple(dict.fromkeys(rows[i]["warnings"] + ("geometry_uncertain",)))
+            return rows, vehicles, estimate
     return _rows_from(estimate, vehicles), vehicles, estimate
+
+
+def _weighted_rss(estimate, event_record, sigma) -> tuple[float, int]:
+    """Method I's weighted residual sum of squares sum ((Z - Z_fit) / sigma_j)^2 and its count."""
+    from bwim.scoring import on_times
+
+    t = event_record.t if estimate.t is None else np.asarray(estimate.t, dtype=float)
+    z = on_times(np.asarray(event_record.t, dtype=float), np.asarray(event_record.measured_moments, dtype=float), t)
+    r = (z - np.asarray(estimate.fitted_moments, dtype=float)) / sigma[None, :]
+    return float(np.sum(r * r)), int(r.size)
+
+
+def _bic(rss: float, m: int, q: int) -> float:
+    """The joint NLP's information criterion (:mod:`bwim.estimators.geometry`), BIC = m ln(E / m)
+    + c q ln(m), c its ``criterion_penalty``."""
+    from bwim.estimators.settings import GeometrySettings
+
+    return float(m * math.log(max(rss, 1e-300) / m) + GeometrySettings().criterion_penalty * q * math.log(m))
+
+
+def _moved(v, factor: float, shift: float):
+    """Detected vehicle ``v`` at ``factor`` times its speed, entering ``shift`` s later, its axles'
+    time gaps kept (the spacings scale with the speed)."""
+    times = np.asarray(v.axle_times_s, dtype=float) + shift
+    speed = float(v.speed_m_s * factor)
+    x = np.asarray(v.passage_times_s[0], dtype=float) - v.axle_times_s[0]      # x_j / v
+    return replace(v, entry_time_s=float(times[0]), speed_m_s=speed,
+                   spacings_m=tuple(float(d * factor) for d in v.spacings_m),
+                   axle_times_s=tuple(float(q) for q in times),
+                   passage_times_s=tuple(tuple(float(q) for q in q0 + x / factor) for q0 in times))
+
+
+def _without_axle(v, j: int):
+    """Detected vehicle ``v`` without its axle ``j`` (0 first)."""
+    keep = [i for i in range(v.axles) if i != j]
+    times = np.asarray(v.axle_times_s, dtype=float)[keep]
+    return replace(v, entry_time_s=float(times[0]), axles=v.axles - 1,
+                   spacings_m=tuple(float(d) for d in np.diff(times) * v.speed_m_s),
+                   axle_times_s=tuple(float(q) for q in times),
+                   passage_times_s=tuple(v.passage_times_s[i] for i in keep),
+                   axle_loads_N=tuple(v.axle_loads_N[i] for i in keep))
+
+
+def check_geometry(event_record, vehicles, estimate, sigma, lines, problem, options):
+    """The default path's check of the detection's geometry (Method I on it, :func:`_geometry_step`):
+    ``(vehicles, estimate, flagged)`` (``flagged`` the indices of the vehicles to flag
+    ``geometry_uncertain``) when the record asks for another geometry, None when the detection's
+    stands.
+
+    1. **Speed and entry.**  For each vehicle, Method I's unconstrained weighted fit of the whole
+       event with its speed and entry time moved (:func:`bwim.trust.geometry_offset`; the others
+       held).  Where the best residual is below :data:`bwim.trust.GEOMETRY_RESIDUAL_RATIO` of the
+       detection's, the detection's speed was off (measured on the one-hour benchmark record: the
+       slow vehicle of an event where a faster one follows it onto the bridge, 7-10 % slow, its
+       gross 5.5-9.6 % light, unflagged): the moved geometry is taken (Method I again), and the
+       vehicle flagged ``geometry_uncertain`` (its axles were found at the wrong speed) unless
+       step 2 drops a spurious axle of it.
+    2. **A spurious axle.**  A vehicle of three or more axles whose lightest axle is below
+       :data:`bwim.trust.LIGHT_AXLE_FRACTION` of its lighter neighbour's is refitted without it;
+       the smaller model is taken where it explains the record as well by the joint NLP's BIC
+       (:func:`_bic`, its ``criterion_penalty``; the axle's weight is one unknown fewer).  Where
+       the axle is needed (a light axle the record supports, e.g. an empty trailer's) the vehicle
+       keeps it, unflagged.
+    """
+    from bwim.api import identify
+    from bwim.influence import resolve
+    from bwim.trust import GEOMETRY_RESIDUAL_RATIO, LIGHT_AXLE_FRACTION, geometry_offset
+
+    il = resolve(problem, lines)
+    vehicles = list(vehicles)
+    moved = set()
+    for i, v in enumerate(vehicles):
+        geo = [(u.entry_time_s, u.speed_m_s, np.concatenate([[0.0], np.cumsum(u.spacings_m)])) for u in vehicles]
+        f, dT, best, given = geometry_offset(event_record.t, event_record.measured_moments, sigma, il, geo, i)
+        if best < GEOMETRY_RESIDUAL_RATIO * given:
+            vehicles[i] = _moved(v, f, dT)
+            moved.add(i)
+    if moved:
+        estimate = identify(event_problem(problem, vehicles), event_record, method="static", **options)
+    flagged, dropped = set(moved), False
+    for i in range(len(vehicles) - 1, -1, -1):
+        v = vehicles[i]
+        w = np.asarray(_split(np.asarray(estimate.axle_weights, dtype=float), vehicles)[i])
+        if v.axles < 3:
+            continue
+        j = int(np.argmin(w))
+        neighbour = min(w[k] for k in (j - 1, j + 1) if 0 <= k < w.size)
+        if not w[j] < LIGHT_AXLE_FRACTION * neighbour:
+            continue
+        trial = vehicles[:i] + [_without_axle(v, j)] + vehicles[i + 1:]
+        est2 = identify(event_problem(problem, trial), event_record, method="static", **options)
+        e1, m = _weighted_rss(estimate, event_record, sigma)
+        e2, _ = _weighted_rss(est2, event_record, sigma)
+        q = sum(u.axles for u in vehicles)
+        if _bic(e2, m, q - 1) <= _bic(e1, m, q):          # as well without it: the axle was spurious
+            vehicles, estimate, dropped = trial, est2, True
+            flagged.discard(i)
+    if not (moved or flagged or dropped):
+        return None
+    return vehicles, estimate, flagged
 
 
 def weigh_event(task: dict) -> dict:

@@ -210,6 +210,10 @@ class GeometryFit:
     criterion : "bic"; time_s : wall time of the fit [s]; fitted_moments : (n_t, k) the model's
         moments at the record's samples [N m].
     warnings : event-level warnings (e.g. ``no_vehicle_found``).
+    objective : the chosen solve's objective at its converged point, ``E`` of the module
+        docstring (the weighted, AR(2)-whitened residual sum of squares over the decimated
+        samples, in noise units; NaN when no solve ran): fits of one event from different
+        starts compare by it.
     """
 
     vehicles: tuple[FittedVehicle, ...]
@@ -220,6 +224,7 @@ class GeometryFit:
     time_s: float = 0.0
     fitted_moments: np.ndarray | None = field(default=None, repr=False)
     warnings: tuple = ()
+    objective: float = float("nan")
 
     def __len__(self) -> int:
         return len(self.vehicles)
@@ -241,7 +246,8 @@ class GeometryFit:
                 "solver": {"name": s.name, "status": s.status, "success": s.success,
                            "iterations": s.iterations, "time_s": s.time_s},
                 "fit_residual": self.fit_residual, "starts": self.starts, "criterion": self.criterion,
-                "time_s": self.time_s, "warnings": [w.to_dict() for w in self.warnings]}
+                "time_s": self.time_s, "warnings": [w.to_dict() for w in self.warnings],
+                "objective": self.objective}
 
 
 # ====================================================================== influence lines as hinges
@@ -677,7 +683,7 @@ def fit_geometry(record, detection, influence_lines, settings: GeometrySettings 
             current = _unpack(s2["x"], s2["counts"], ev, settings.acceleration)
     vehicles, fitted, event_res = _report(sol, current, criteria, ev, record, settings)
     return GeometryFit(tuple(vehicles), sol["report"], event_res, runs, "bic",
-                       time.perf_counter() - t_start, fitted)
+                       time.perf_counter() - t_start, fitted, objective=float(sol["f"] * ev.scale))
 
 
 # ====================================================================== reporting
