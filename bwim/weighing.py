@@ -11,7 +11,10 @@ table, if any, is ignored) and a record, and returns a :class:`TrafficLog`, one
    speed, axle count and spacings, with the ``[sensors] axle_detectors``.
 3. **Geometry step** (:func:`_geometry_step`): by default Method I (Eq. 3.58) on the
    detection's geometry as found, each gauge's residual weighted by ``1/sigma_j^2`` (Eq. 3.55's
-   B, the maximum-likelihood weighting); ``geometry="nlp"``: the joint geometry-and-weight NLP
+   B, the maximum-likelihood weighting), the geometry checked against the record
+   (:func:`check_geometry`: a speed and entry time the record explains clearly better are taken,
+   a spurious light axle dropped by BIC, else ``geometry_uncertain``; each event's summary.json
+   keeps the detection's own in ``detection``); ``geometry="nlp"``: the joint geometry-and-weight NLP
    (:func:`bwim.estimators.geometry.fit_geometry`): every vehicle's entry time, speed, spacings
    and axle weights of the event fitted together from the detection's estimate, with the same
    weighting, the axle count by an information criterion, standard errors from the Gauss-Newton
@@ -237,7 +240,8 @@ weighed by Method I on it) or "nlp" (the joint geometry-and-weight NLP,
 
 Why the detection is the default, measured on the one-hour record of ``scripts/benchmark_weigh.py``
 (384 two-axle trucks, 2 processes): detection 79 s, peak memory 0.62 GB, gross weight COST 323
-A(5) (std 1.19 %), 332 of 379 axle counts right, 7 vehicles flagged; the NLP 266 s, 1.46 GB (its
+A(5) (std 1.19 %), 332 of 379 axle counts right, 7 vehicles flagged (with the geometry check,
+:func:`check_geometry`: std 0.79 %, 336 counts right, no vehicle more than 5 % off unflagged); the NLP 266 s, 1.46 GB (its
 cached solvers), 359 counts right but gross B+(7) (std 2.52 %, max 32 %): where the detection
 joins two close vehicles into one, the NLP's axle-count choice fits one vehicle and drops the
 other's axles unflagged (its relative residual, 0.10 median on clean fits of rough roads, does not
@@ -272,7 +276,8 @@ def _geometry_step(event_record, detection, lines, settings, problem=None):
     residual over its noise sigma, the axle count by BIC), its weights the rows'.  "detection":
     Method I (Eq. 3.58) on the geometry-only problem of the event (:func:`event_problem`: the
     detection's entry times, speeds and spacings), the residual of gauge j weighted by
-    ``1/sigma_j^2`` (Eq. 3.55's B; ``settings["noise_sigma"]``).  ``lines`` are the influence
+    ``1/sigma_j^2`` (Eq. 3.55's B; ``settings["noise_sigma"]``), then :func:`check_geometry`
+    (``settings["check_geometry"]``, default true).  ``lines`` are the influence
     lines (None: the FE beam's).  ``vehicles`` carry the geometry the method then runs on; a
     geometry the event's samples do not cover, or a solve that raises, gives rows with NaN weights
     flagged ``weigh_failed`` and the error's text as ``estimate``.
@@ -300,7 +305,10 @@ def _geometry_step(event_record, detection, lines, settings, problem=None):
     except ValueError as exc:
         return _failed_rows(vehicles, "weigh_failed"), vehicles, str(exc)
     if settings.get("check_geometry", True):
-        checked = check_geometry(event_record, vehicles, estimate, sigma, lines, problem, options)
+        try:
+            checked = check_geometry(event_record, vehicles, estimate, sigma, lines, problem, options)
+        except ValueError:                      # a moved geometry the event does not cover: keep the detection's
+            checked = None
         if checked is not None:
             vehicles, estimate, flagged = checked
             rows = _rows_from(estimate, vehicles)
@@ -441,8 +449,12 @@ def weigh_event(task: dict) -> dict:
         from bwim.api import identify
 
         try:
+            uncertain = ["geometry_uncertain" in r["warnings"] for r in rows]   # the geometry's flag stays
             estimate = identify(event_problem(problem, vehicles), rec, method=method, **task["options"])
             rows = _rows_from(estimate, vehicles)
+            for r, u in zip(rows, uncertain):
+                if u:
+                    r["warnings"] = tuple(dict.fromkeys(r["warnings"] + ("geometry_uncertain",)))
         except ValueError as exc:
             rows, estimate = _failed_rows(vehicles, "weigh_failed"), str(exc)
     t3 = time.perf_counter()

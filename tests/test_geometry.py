@@ -220,3 +220,15 @@ def test_explain_prints_the_geometry_nlp_with_its_sizes():
     assert ex.sizes() == {"vehicles": 7, "AR(2)": 6}
     text = format_text(ex)
     assert "Hessian of the Lagrangian: 13 x 13" in text and "BIC" in text
+
+
+def test_the_objective_is_the_weighted_residual_sum_of_squares_at_the_converged_point():
+    sigma = 2e3
+    rec = static_record(**TRUCK, sigma=sigma, seed=3)
+    start = detection(TRUCK["speed"] * 1.02, TRUCK["entry"] + 0.01, (3.4, 1.5), (50e3, 90e3, 70e3), sigma)
+    fit = fit_geometry(rec, start, closed_form(SPAN, GAUGES), whitening="none", count_candidates=False,
+                       starts=1, kink_samples=0)
+    assert rec.t.size <= GeometrySettings().max_samples            # no decimation: every sample counts
+    r = (np.asarray(rec.measured_moments) - fit.fitted_moments)[2:] / sigma   # E's sum starts at the third
+    assert fit.objective == pytest.approx(float(np.sum(r ** 2)), rel=1e-8)
+    assert fit.to_dict()["objective"] == fit.objective
