@@ -242,19 +242,27 @@ def arrival_offset(problem, record, influence_lines=None) -> tuple[float, float,
 def _weighted_residuals(t, z, il, fixed, candidates) -> np.ndarray:
     """Residual sum of squares of the unconstrained weighted fit ``Z/sigma ~ A N/sigma`` (Eq. 3.58
     with B = diag(1/sigma_j^2) and no bounds) with the axles ``fixed`` (positions (n_t, n_f)) and
-    those of one vehicle at each candidate ``(entry_time, speed, offsets)`` of ``candidates``."""
+    those of one vehicle at each candidate ``(entry_time, speed, offsets)`` of ``candidates``: the
+    normal equations of all candidates solved at once (a trace-relative ridge of 1e-12 keeps an
+    axle that never reaches the span from making them singular)."""
     k = z.shape[1]
     b = z.T.ravel()
-    af = il(fixed.ravel()).reshape(t.size, fixed.shape[1], k).transpose(2, 0, 1).reshape(-1, fixed.shape[1]) \
-        if fixed.shape[1] else np.zeros((b.size, 0))
-    out = np.empty(len(candidates))
-    for c, (T, v, off) in enumerate(candidates):
-        x = v * (t[:, None] - T) - np.asarray(off)[None, :]
-        am = il(x.ravel()).reshape(t.size, x.shape[1], k).transpose(2, 0, 1).reshape(-1, x.shape[1])
-        a = np.hstack([af, am])
-        n_hat = np.linalg.lstsq(a, b, rcond=None)[0]
-        out[c] = float(np.sum((b - a @ n_hat) ** 2))
-    return out
+    nf = fixed.shape[1]
+    af = (il(fixed.ravel()).reshape(t.size, nf, k).transpose(2, 0, 1).reshape(-1, nf) if nf
+          else np.zeros((b.size, 0)))
+    T = np.array([c[0] for c in candidates])
+    v = np.array([c[1] for c in candidates])
+    off = np.array([c[2] for c in candidates])                       # (c, K)
+    x = v[:, None, None] * (t[None, :, None] - T[:, None, None]) - off[:, None, :]    # (c, t, K)
+    nc, K = off.shape
+    am = il(x.ravel()).reshape(nc, t.size, K, k).transpose(0, 3, 1, 2).reshape(nc, -1, K)
+    a = np.concatenate([np.broadcast_to(af, (nc,) + af.shape), am], axis=2)           # (c, t k, n)
+    at = a.transpose(0, 2, 1)
+    gram = at @ a
+    rhs = at @ b
+    ridge = 1e-12 * np.trace(gram, axis1=1, axis2=2)[:, None, None] * np.eye(nf + K)[None]
+    n_hat = np.linalg.solve(gram + ridge, rhs[..., None])[..., 0]
+    return np.maximum(float(b @ b) - np.einsum("cn,cn->c", rhs, n_hat), 0.0)
 
 
 def geometry_offset(t, moments, sigma, influence_lines, vehicles, index: int,
