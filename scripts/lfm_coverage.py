@@ -12,7 +12,8 @@ Over noise seeds on one crossing the errors spread only by the noise, while the 
 standard deviation also holds the uncertainty about this crossing's dynamic loads (which the
 noise seeds do not resample), so that coverage is the noise-only one and comes out above 95 %.
 
-Run:  python scripts/lfm_coverage.py [--seeds 200] [--fit] [--vary-road]
+Run:  python scripts/lfm_coverage.py [--seeds 200] [--fit] [--vary-road] [--road ISO-C --speed 10]
+      [--components bandpass resonant]
 """
 from __future__ import annotations
 
@@ -38,9 +39,12 @@ def main(argv=None):
     ap.add_argument("--vary-road", action="store_true", help="a new road profile for every seed")
     ap.add_argument("--road", default="ISO-A")
     ap.add_argument("--speed", type=float, default=20.0)
+    ap.add_argument("--components", nargs="+", default=None,
+                    help="the LFM's components (lfm_components), e.g. bandpass resonant; default the settings'")
     args = ap.parse_args(argv)
+    opts = {} if args.components is None else {"components": tuple(args.components)}
     problem, rec = record(args.road, args.speed, 1)
-    hyp = None if args.fit else bwim.identify(problem, rec, method="lfm").details["lfm_hyperparameters"]
+    hyp = None if args.fit else bwim.identify(problem, rec, method="lfm", **opts).details["lfm_hyperparameters"]
     truth = rec.static_axle_loads
     errs, sds, gsds, times, warns = [], [], [], [], 0
     for s in range(1, args.seeds + 1):
@@ -49,7 +53,7 @@ def main(argv=None):
         else:
             r = dataclasses.replace(rec, measured_moments=add_noise(rec.moments, 0.05, 1000 + s))
         t0 = time.perf_counter()
-        e = bwim.identify(problem, r, method="lfm", **({} if hyp is None else {"hyperparameters": hyp}))
+        e = bwim.identify(problem, r, method="lfm", **opts, **({} if hyp is None else {"hyperparameters": hyp}))
         times.append(time.perf_counter() - t0)
         warns += bool(e.warnings)
         errs.append(e.axle_weights - truth)
@@ -59,6 +63,7 @@ def main(argv=None):
     axle = (np.abs(errs) <= 1.96 * sds).mean(axis=0)
     gross = (np.abs(errs.sum(axis=1)) <= 1.96 * gsds).mean()
     mode = "vary road" if args.vary_road else ("fit every seed" if args.fit else "hyperparameters held")
+    mode += f", components {' '.join(args.components) if args.components else 'default'}"
     print(f"{args.road} {args.speed:g} m/s, {args.seeds} seeds ({mode}): gross covered {gross:.1%}, "
           f"axles {', '.join(f'{c:.1%}' for c in axle)}")
     print(f"  gross error mean {errs.sum(axis=1).mean():.0f} N, spread {errs.sum(axis=1).std():.0f} N; "

@@ -6,7 +6,7 @@ The reference set-up (problems/reference.toml) at 200 Hz and 5 % noise on an ISO
 weight's 95 % interval, and the identification time (median over the seeds, with the DP+USC time
 of the same run and the load average).
 
-Run:  python scripts/lfm_reference.py [--seeds 1 2 3]
+Run:  python scripts/lfm_reference.py [--seeds 1 2 3] [--components bandpass resonant]
 """
 from __future__ import annotations
 
@@ -38,7 +38,10 @@ def record(road, speed, seed):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--components", nargs="+", default=None,
+                    help="the LFM's components (lfm_components), e.g. bandpass resonant; default the settings'")
     args = ap.parse_args(argv)
+    lfm_options = {} if args.components is None else {"components": tuple(args.components)}
     for road, speed in CASES:
         rows = []
         for seed in args.seeds:
@@ -49,7 +52,7 @@ def main(argv=None):
             usc = bwim.identify(problem, rec, method="dp-usc", modes=10)
             t_usc = time.perf_counter() - t0
             t0 = time.perf_counter()
-            lfm = bwim.identify(problem, rec, method="lfm")
+            lfm = bwim.identify(problem, rec, method="lfm", **lfm_options)
             t_lfm = time.perf_counter() - t0
             true_w = rec.static_axle_loads
             gs = lfm.details["gross_weight_std_N"]

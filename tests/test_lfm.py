@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.integrate
 import scipy.linalg
 
 import bwim
@@ -19,6 +20,7 @@ from bwim.problem import problem_from_dict
 ROOT = Path(__file__).resolve().parent.parent
 TWO = ROOT / "problems" / "two_moving_forces.toml"
 PRIOR = KN.LoadPrior(("resonant", "matern52"), ((5.0, 0.05, 2000.0), (0.03, 800.0)))
+BANDPASS = KN.LoadPrior(("bandpass", "resonant"), ((3.0, 0.1, 2500.0), (15.0, 0.2, 800.0)))
 NOISE = np.array([3000.0, 4000.0, 3500.0])
 SW = 1e6
 
@@ -37,7 +39,8 @@ def small():
 
 
 def test_van_loan_by_taylor_equals_scipy_and_the_stationary_identity():
-    for kind, par in (("resonant", (12.0, 0.03, 0.7)), ("matern32", (0.05, 1.3)), ("matern52", (0.02, 0.4))):
+    for kind, par in (("resonant", (12.0, 0.03, 0.7)), ("bandpass", (2.0, 0.2, 1.1)), ("matern32", (0.05, 1.3)),
+                      ("matern52", (0.02, 0.4))):
         F, Lq, P = KN.component(kind, par)
         Ad, Qd = KN.van_loan(F, Lq, 0.005)
         At, Qt = KN.van_loan(F, Lq, 0.005, KN.squarings_for(2 * KN.drift_norm_bound(kind, par) * 0.005))
@@ -47,7 +50,30 @@ def test_van_loan_by_taylor_equals_scipy_and_the_stationary_identity():
         assert np.allclose(F @ P + P @ F.T + Lq, 0, atol=1e-10 * np.abs(Lq).max())
 
 
-def test_smoother_equals_the_dense_gaussian_posterior(small):
+def test_bandpass_kernel_is_the_rate_of_a_damped_mode_with_no_power_at_zero_frequency():
+    """"bandpass" is u = x'/w of x'' + 2 zeta w x' + w^2 x = noise: its covariance is the closed form
+    sigma^2 e^(-zeta w t) (cos w_d t - zeta / sqrt(1 - zeta^2) sin w_d t) and integrates to zero over
+    all lags (its spectrum vanishes at 0 Hz), while "resonant" (u = x) has the + sign and power there."""
+    f, zeta, sigma = 2.0, 0.2, 1500.0
+    w = 2 * np.pi * f
+    wd = w * np.sqrt(1 - zeta**2)
+    t = np.linspace(0.0, 12.0, 24001)
+    k_bp = KN.LoadPrior(("bandpass",), ((f, zeta, sigma),)).covariance(t)
+    k_res = KN.LoadPrior(("resonant",), ((f, zeta, sigma),)).covariance(t)
+    c = zeta / np.sqrt(1 - zeta**2)
+    decay = sigma**2 * np.exp(-zeta * w * t)
+    np.testing.assert_allclose(k_bp, decay * (np.cos(wd * t) - c * np.sin(wd * t)), atol=1e-9 * sigma**2)
+    np.testing.assert_allclose(k_res, decay * (np.cos(wd * t) + c * np.sin(wd * t)), atol=1e-9 * sigma**2)
+    # the spectrum at 0 Hz is 2 * integral_0^inf k: zero for the rate, 4 zeta sigma^2 / w for x
+    S0_bp = 2 * scipy.integrate.trapezoid(k_bp, t)
+    S0_res = 2 * scipy.integrate.trapezoid(k_res, t)
+    assert abs(S0_bp) <= 1e-5 * sigma**2 / w         # the trapezoid rule's error; S0_res is 0.8 sigma^2 / w
+    np.testing.assert_allclose(S0_res, 4 * zeta * sigma**2 / w, rtol=1e-6)
+
+
+@pytest.mark.parametrize("prior", [PRIOR, BANDPASS], ids=["resonant+matern52", "bandpass+resonant"])
+def test_smoother_equals_the_dense_gaussian_posterior(small, prior):
+    PRIOR = prior
     _, rec, h, model, st = small
     am = augmented_model(st, h, [PRIOR, PRIOR], NOISE, SW, model.moment_scale, 2e4)
     z = rec.measured_moments
@@ -77,15 +103,16 @@ def test_smoother_equals_the_dense_gaussian_posterior(small):
     assert np.abs(flat - mean).max() <= 1e-5 * np.abs(mean).max()
 
 
-def test_likelihood_graph_equals_the_filter_and_its_gradient_finite_differences(small):
+@pytest.mark.parametrize("kinds", [("resonant", "resonant"), ("bandpass", "resonant")], ids="+".join)
+def test_likelihood_graph_equals_the_filter_and_its_gradient_finite_differences(small, kinds):
     _, rec, h, model, st = small
     g, L0 = model.moment_scale, 2e4
     comps = ((5.0, 0.05, 2000.0), (15.0, 0.2, 800.0))
-    prior = KN.LoadPrior(("resonant", "resonant"), comps)
+    prior = KN.LoadPrior(kinds, comps)
     am = augmented_model(st, h, [prior, prior], NOISE, SW, g, L0)
     z = rec.measured_moments / am.moment_unit
     f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, z, am.x0, am.P0)
-    structure = LK.LFMStructure(("resonant", "resonant"), 2, 3, True)
+    structure = LK.LFMStructure(kinds, 2, 3, True)
     graph = LK.likelihood_graph(structure, st.n_states, st.n_stages, h, 4, True)
     p = graph.pack(np.column_stack(st.F_blocks), st.Q / g, st.G, st.D / g, z, SW / L0)
     theta = np.log([5.0, 0.05, 2000 / L0, 15.0, 0.2, 800 / L0] + list(NOISE / (g * L0)))

@@ -382,7 +382,7 @@ class MHESettings(MethodTwoSettings):
 
 
 # ====================================================================== Method II, latent force model
-LFM_COMPONENTS = ("resonant", "matern32", "matern52")
+LFM_COMPONENTS = ("resonant", "bandpass", "matern32", "matern52")
 LFM_SHARINGS = ("shared", "per-axle", "coupled")
 
 
@@ -419,7 +419,8 @@ class LFMSettings:
     load_position : as for DP, default "midpoint".
     coordinates : as for DP, default "modal".
     components : each axle's dynamic-load prior, TOML ``lfm_components``: a list of "resonant"
-        (a damped mode), "matern32", "matern52"; default two resonant modes (body, axle hop).
+        (a damped mode), "bandpass" (the same mode with no power at 0 Hz, as an inertial force has),
+        "matern32", "matern52"; default two resonant modes (body, axle hop).
     sharing : "shared" (default: one set of hyperparameters for all axles), "per-axle", or
         "coupled" (each component a latent force shared by the axles with per-axle in-phase and
         quadrature gains plus each axle's own part of the same dynamics, so the axles' loads are
@@ -478,7 +479,7 @@ class LFMSettings:
                              f"got {shown(self.components)}")
         _set(self, "components", comps)
         check_choice("lfm_sharing", self.sharing, LFM_SHARINGS)
-        n_res = sum(c == "resonant" for c in comps)
+        n_res = sum(c in ("resonant", "bandpass") for c in comps)
         if self.frequency_bounds is not None:
             _set(self, "frequency_bounds", _check_pairs("lfm_frequency_bounds", self.frequency_bounds, n_res))
         _set(self, "damping_bounds", _check_pairs("lfm_damping_bounds", self.damping_bounds, 1)[0])
@@ -506,7 +507,7 @@ class LFMSettings:
         """(lower, upper) [Hz] of each resonant component (the defaults where none are given)."""
         if self.frequency_bounds is not None:
             return self.frequency_bounds
-        n = sum(c == "resonant" for c in self.components)
+        n = sum(c in ("resonant", "bandpass") for c in self.components)
         return tuple([(0.5, 6.0), (6.0, 40.0)][i] if i < 2 else (0.5, 40.0) for i in range(n))
 
 

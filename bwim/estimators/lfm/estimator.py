@@ -29,7 +29,8 @@ import numpy as np
 from bwim.estimate import Estimate, SolverReport
 from bwim.estimators.lfm import smoother as KS
 from bwim.estimators.lfm.augmented import augmented_model, log_likelihood_physical
-from bwim.estimators.lfm.kernels import PARAMETERS, CoupledPrior, LoadPrior, drift_norm_bound, squarings_for
+from bwim.estimators.lfm.kernels import (PARAMETERS, RESONANT_KINDS, CoupledPrior, LoadPrior, drift_norm_bound,
+                                         squarings_for)
 from bwim.estimators.lfm.likelihood import LFMStructure, fit, likelihood_graph
 from bwim.estimators.method_two import record_model
 from bwim.estimators.settings import LFMSettings, resolve
@@ -59,7 +60,7 @@ def parameter_bounds(settings: LFMSettings, structure: LFMStructure, z_std, L0, 
     per_group_lo, per_group_hi = [], []
     r = 0
     for kind in structure.kinds:
-        if kind == "resonant":
+        if kind in RESONANT_KINDS:
             fb = res_bounds[r]
             r += 1
             per_group_lo += [fb[0], settings.damping_bounds[0], settings.sigma_bounds[0]]
@@ -86,7 +87,7 @@ def _coupled_bounds(settings: LFMSettings, structure: LFMStructure, z_std, unit)
     r = 0
     slo, shi = np.log(settings.sigma_bounds)
     for kind in structure.kinds:
-        if kind == "resonant":
+        if kind in RESONANT_KINDS:
             fb = res_bounds[r]
             r += 1
             lo += [math.log(fb[0]), math.log(settings.damping_bounds[0])]

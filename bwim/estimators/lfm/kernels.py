@@ -8,12 +8,19 @@ of Alvarez, Luengo and Lawrence, 2009, written as states: REFERENCES.md):
 * ``"resonant"``: a damped resonant mode (frequency f [Hz], damping ratio zeta, standard
   deviation sigma [N]) ``u'' + 2 zeta w u' + w^2 u = noise``, w = 2 pi f: a truck's body bounce
   and pitch (about 1-5 Hz) or axle hop (about 8-20 Hz) driven by the road;
+* ``"bandpass"``: the same mode seen through its rate, ``u = x'/w`` with ``x'' + 2 zeta w x' +
+  w^2 x = noise``: the spectrum vanishes at 0 Hz (as ``f^2``).  A dynamic axle load is an
+  inertial force (the masses above the tyre times their accelerations: for a quarter car
+  ``F_dyn = m_s y_s'' + m_u y_u''``), so its spectrum vanishes at 0 Hz and its time average over a
+  crossing is small (Cebon, *Handbook of Vehicle-Road Interaction*, 1999, ch. 5); a prior with
+  power at 0 Hz (``"resonant"``) lets the dynamic part take up part of the static weight;
 * ``"matern32"``, ``"matern52"``: Matern kernels with length scale ell [s] and sigma [N]
   (lambda = sqrt(3) / ell, sqrt(5) / ell).
 
 The states are scaled so that every component has ``P_inf`` of order sigma^2 and ``F h`` of
 order ``w h`` (``s = [u, u'/w]`` resp. ``[u, u'/lam, u''/lam^2]``), which keeps the matrix
-exponential well conditioned; ``H = [1, 0, ...]`` in every case.
+exponential well conditioned; ``H = [1, 0, ...]`` (:func:`output_index`: the load is the first
+state), except ``"bandpass"`` whose load is the second state ``u'/w`` (also of variance sigma^2).
 
 Every builder works on floats (NumPy) and on CasADi SX/MX scalars alike (it only uses
 arithmetic), so the likelihood graph (:mod:`bwim.estimators.lfm.likelihood`) differentiates the
@@ -26,9 +33,13 @@ import math
 
 import numpy as np
 
-COMPONENT_KINDS = ("resonant", "matern32", "matern52")
+COMPONENT_KINDS = ("resonant", "bandpass", "matern32", "matern52")
+
+RESONANT_KINDS = ("resonant", "bandpass")
+"""The kinds parameterised by a frequency, a damping ratio and a sigma."""
 
 PARAMETERS = {"resonant": ("frequency_hz", "damping", "sigma_n"),
+              "bandpass": ("frequency_hz", "damping", "sigma_n"),
               "matern32": ("length_s", "sigma_n"), "matern52": ("length_s", "sigma_n")}
 """The hyperparameters of each component kind, in order (units: Hz, -, s, N)."""
 
@@ -36,6 +47,11 @@ PARAMETERS = {"resonant": ("frequency_hz", "damping", "sigma_n"),
 def state_size(kind: str) -> int:
     """States of one component."""
     return 3 if kind == "matern52" else 2
+
+
+def output_index(kind: str) -> int:
+    """The state of a component that is its load (``H = e_i``)."""
+    return 1 if kind == "bandpass" else 0
 
 
 def _mat(rows):
@@ -61,7 +77,7 @@ def component(kind: str, params):
     F : (m, m) drift.  Lqc : (m, m) ``L Qc L^T`` (the diffusion).  P_inf : (m, m) the stationary
     covariance, solving ``F P + P F^T + L Qc L^T = 0``.
     """
-    if kind == "resonant":
+    if kind in RESONANT_KINDS:
         f, zeta, sigma = params
         w = 2 * math.pi * f
         s2 = sigma * sigma
@@ -92,7 +108,7 @@ def component(kind: str, params):
 
 def drift_norm_bound(kind: str, upper) -> float:
     """An upper bound of ||F||_1 [1/s] over hyperparameters up to ``upper`` (for the squarings)."""
-    if kind == "resonant":
+    if kind in RESONANT_KINDS:
         f, zeta, _ = upper
         return 2 * math.pi * f * (1 + 2 * zeta)
     lam = (math.sqrt(3.0) if kind == "matern32" else math.sqrt(5.0)) / upper[0]
@@ -192,7 +208,7 @@ class LoadPrior:
         F = _blkdiag([b[0] for b in blocks])
         Lq = _blkdiag([b[1] for b in blocks])
         P = _blkdiag([b[2] for b in blocks])
-        H = np.concatenate([np.eye(1, state_size(k)).ravel() for k in self.kinds])
+        H = np.concatenate([np.eye(1, state_size(k), output_index(k)).ravel() for k in self.kinds])
         return F, Lq, P, H
 
     def discrete(self, h: float):
@@ -227,7 +243,7 @@ def _blkdiag(blocks):
 
 def drift_scale(kind: str, params):
     """The frequency w [rad/s] (resonant) or lambda [1/s] (Matern) that scales a component's drift."""
-    if kind == "resonant":
+    if kind in RESONANT_KINDS:
         return 2 * math.pi * params[0]
     return (math.sqrt(3.0) if kind == "matern32" else math.sqrt(5.0)) / params[0]
 
@@ -381,7 +397,7 @@ class CoupledPrior:
         for i in range(a):
             j = i * m
             for k in self.kinds:
-                H[i, j] = 1.0
+                H[i, j + output_index(k)] = 1.0
                 j += state_size(k)
         return H
 

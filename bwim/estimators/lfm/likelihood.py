@@ -30,7 +30,8 @@ import casadi as ca
 import numpy as np
 
 from bwim.cache import StructureCache
-from bwim.estimators.lfm.kernels import PARAMETERS, component, coupled_blocks, expm_taylor, state_size
+from bwim.estimators.lfm.kernels import (PARAMETERS, component, coupled_blocks, expm_taylor, output_index,
+                                         state_size)
 
 
 @dataclass(frozen=True)
@@ -151,7 +152,7 @@ def _hl(structure: LFMStructure) -> np.ndarray:
         Hl[i, i] = 1.0
         j = a + i * m
         for k in structure.kinds:
-            Hl[i, j] = 1.0
+            Hl[i, j + output_index(k)] = 1.0
             j += state_size(k)
     return Hl
 
