@@ -14,7 +14,7 @@ Eq. 3.73, which DP+USC uses for the dynamic part) can extract, seed by seed:
 * ``smooth best``  -- a Matern-3/2 prior (correlation time and variance chosen against the truth):
   what a smoothness regulariser could do;
 * ``LFM``          -- the latent force model (``bwim.identify(method="lfm")``: two
-  resonant modes a load, hyperparameters by maximum likelihood from the record alone);
+  damped modes a load (the settings' default components), hyperparameters by maximum likelihood from the record alone);
 * ``spectral``     -- a prior that knows the forces' harmonics (frequencies, amplitudes, and the
   phase relation between the two forces; the phases themselves random;
   :func:`bwim.estimators.dp.harmonic_prior_covariance`): what the data allow given the right

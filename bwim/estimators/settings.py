@@ -420,7 +420,16 @@ class LFMSettings:
     coordinates : as for DP, default "modal".
     components : each axle's dynamic-load prior, TOML ``lfm_components``: a list of "resonant"
         (a damped mode), "bandpass" (the same mode with no power at 0 Hz, as an inertial force has),
-        "matern32", "matern52"; default two resonant modes (body, axle hop).
+        "matern32", "matern52"; default ("bandpass", "resonant"): the body mode with no power at
+        0 Hz, the axle-hop mode as a plain resonance.  Measured on the reference set-up (200 Hz,
+        5 % noise, seeds 1-6) against ("resonant", "resonant"): ISO-C 10 m/s load error 0.390 of the
+        constant baseline's against 0.417, the gross error's spread over 200 crossings (a new road
+        and noise each, hyperparameters held) 523 N against 748 N on ISO-C and 565 N against 728 N on
+        ISO-A, and the axle weights' 95 % intervals covering 93-96.5 % of those crossings against
+        100 % (the old prior's power at 0 Hz let the dynamic part take up part of the static
+        weight, so its intervals were about twice the errors' spread); two forces 0.449 / 0.279
+        at 5 % / 1 % noise against 0.427 / 0.278.  ("bandpass", "bandpass") is as good on the errors
+        but its intervals cover only 73-87 % on ISO-C.
     sharing : "shared" (default: one set of hyperparameters for all axles), "per-axle", or
         "coupled" (each component a latent force shared by the axles with per-axle in-phase and
         quadrature gains plus each axle's own part of the same dynamics, so the axles' loads are
@@ -456,7 +465,7 @@ class LFMSettings:
     static_correction: bool = _setting(True)
     load_position: str = _setting("midpoint")
     coordinates: str = _setting("modal")
-    components: tuple = _setting(("resonant", "resonant"), toml="lfm_components")
+    components: tuple = _setting(("bandpass", "resonant"), toml="lfm_components")
     sharing: str = _setting("shared", toml="lfm_sharing")
     frequency_bounds: tuple | None = _setting(None, "Hz", toml="lfm_frequency_bounds")
     damping_bounds: tuple = _setting((0.005, 1.0), toml="lfm_damping_bounds")
