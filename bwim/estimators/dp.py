@@ -40,7 +40,10 @@ with the trace of the influence matrix ``A`` from one forward covariance pass (t
 covariance of the loads given the state is ``H_j^-1``; no dense matrix is formed), and the
 L-curve's corner (maximum curvature of ``(log ||Z - Z_hat||, log ||P||)``, with ``||(I - Pi) P||``
 for USC) over a lambda grid.  For USC both use the converged fixed point, obtained in closed form
-from ``n_axles`` extra sweeps (Woodbury), not by iterating at every grid point.
+from ``n_axles`` extra sweeps (Woodbury), not by iterating at every grid point.  The whole grid is
+evaluated at once from one tridiagonal reduction of the stacked system's Gram matrix
+(:class:`GramTikhonov`: the same numbers to ~1e-10), the DP per lambda only where that does not fit
+in memory.
 """
 from __future__ import annotations
 
