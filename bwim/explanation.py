@@ -478,6 +478,8 @@ def explain_lfm(problem, record, how="record", settings=None) -> Explanation:
     k, a = st.n_outputs, st.n_axles
     structure = LFMStructure(tuple(settings.components), a, k, settings.sharing == "shared",
                              settings.sharing == "coupled")
+    if settings.sharing == "delayed":
+        structure = E.delayed_structure(settings, st, h, k)
     L0 = d["lfm_load_scale_N"]
     priors, noise = E.priors_from_values(structure, d["lfm_hyperparameters"], 1.0, 1.0)
     am = augmented_model(st, h, priors, noise, settings.weight_prior_std, g, L0)
@@ -493,7 +495,8 @@ def explain_lfm(problem, record, how="record", settings=None) -> Explanation:
                               "sharing": settings.sharing, "starts": settings.starts})
     per = structure.per_group
     for grp in range(structure.groups):
-        who = "coupled" if structure.coupled else ("all axles" if structure.shared else f"axle {grp + 1}")
+        who = ("delayed road" if structure.delayed else "coupled" if structure.coupled else
+               ("all axles" if structure.shared else f"axle {grp + 1}"))
         ex.variables.append({"name": f"theta[{who}]", "size": per,
                              "meaning": "log frequency, damping, sigma of each resonant mode (log length scale, "
                                         "sigma of a Matern component)"})

@@ -58,7 +58,7 @@ def matern32(t_mid, axle, ell, var):
     return np.where(axle[:, None] == axle[None, :], var * (1 + d) * np.exp(-d), 0.0)
 
 
-def one_seed(noise, seed, modes, grid):
+def one_seed(noise, seed, modes, grid, delayed=False):
     problem, rec = benchmark(noise, seed)
     t = rec.t
     h = t[1] - t[0]
@@ -67,6 +67,8 @@ def one_seed(noise, seed, modes, grid):
     row = {"baseline": baseline}
 
     row["LFM"] = load_error_percent(api.identify(problem, rec, method="lfm").loads, truth)
+    if delayed:     # the delayed-road prior (lfm_sharing = "delayed"), default components
+        row["LFM delayed"] = load_error_percent(api.identify(problem, rec, method="lfm", sharing="delayed").loads, truth)
     est = D.identify_dp(problem, rec, usc=True, regularization="gcv", modes=modes)
     row["DP+USC gcv"] = load_error_percent(est.loads, truth)
     row["DP+USC best"] = min((load_error_percent(D.identify_dp(problem, rec, usc=True, regularization=lam,
@@ -102,9 +104,10 @@ def main(argv=None):
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5, 6])
     ap.add_argument("--noise", type=float, default=0.05)
     ap.add_argument("--modes", type=int, default=10)
+    ap.add_argument("--delayed", action="store_true", help="add the LFM row with lfm_sharing = 'delayed'")
     args = ap.parse_args(argv)
     grid = np.logspace(-4, 1, 33)
-    rows = [one_seed(args.noise, s, args.modes, grid) for s in args.seeds]
+    rows = [one_seed(args.noise, s, args.modes, grid, args.delayed) for s in args.seeds]
     names = list(rows[0])
     print(f"two moving forces, {args.noise:.0%} noise, {args.modes} modes: load error (Eq. 3.86) "
           f"[%] front/rear, and mean ratio to the constant baseline")

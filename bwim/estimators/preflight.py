@@ -46,6 +46,11 @@ def check_method(method: str, settings, problem) -> None:
         if settings.hyperparameters is not None and problem is not None:
             st = LFMStructure(tuple(settings.components), problem.n_axles, len(problem.sensor_positions),
                               settings.sharing == "shared", settings.sharing == "coupled")
+            if settings.sharing == "delayed":       # the count does not depend on the delays' values
+                from bwim.estimators.lfm.estimator import road_components
+
+                st = LFMStructure(st.kinds, st.n_axles, st.n_sensors, False, False, (0.0,) * st.n_axles,
+                                  road_components(settings))
             if len(settings.hyperparameters) != st.n_theta:
                 raise ValueError(f"identification.lfm_hyperparameters: {st.n_theta} values needed "
                                  f"({', '.join(st.names())}), got {len(settings.hyperparameters)}")

@@ -383,7 +383,7 @@ class MHESettings(MethodTwoSettings):
 
 # ====================================================================== Method II, latent force model
 LFM_COMPONENTS = ("resonant", "bandpass", "matern32", "matern52")
-LFM_SHARINGS = ("shared", "per-axle", "coupled")
+LFM_SHARINGS = ("shared", "per-axle", "coupled", "delayed")
 
 
 def _check_pairs(name: str, value, count: int | None = None):
@@ -440,7 +440,12 @@ class LFMSettings:
         load error, "shared" with the same components 0.368; 0.366 and the defaults 0.427; 0.407:
         most of the gain is the split body band, the coupling adds about 0.01 (the axles' coupling
         there is mostly the rear axle's delayed road, which no finite state captures).  Not the
-        default: 24 hyperparameters against 9 and a slower fit.
+        default: 24 hyperparameters against 9 and a slower fit.  "delayed": one latent road input
+        drives the body-band components, each later axle meeting it delayed by its offset / speed
+        (an all-pass Pade approximant), each axle its road through its own in-phase and quadrature
+        gains plus its own residual of the same dynamics; the other components each axle's own
+        (:class:`bwim.estimators.lfm.kernels.DelayedPrior`,
+        :data:`bwim.estimators.lfm.estimator.ROAD_BAND_HZ`; fitted from the shared prior's maximum).
     frequency_bounds : [Hz] one (lower, upper) a resonant component, TOML
         ``lfm_frequency_bounds``; default (0.5, 6) for the first, (6, 40) for the second, (0.5, 40)
         beyond.
@@ -502,7 +507,7 @@ class LFMSettings:
         if self.hyperparameters is not None:
             v = check_finite_array("identification.lfm_hyperparameters", self.hyperparameters)
             # a coupled prior's gains are signed (the estimator checks its positive ones)
-            if v.ndim != 1 or (np.any(v <= 0) and self.sharing != "coupled"):
+            if v.ndim != 1 or (np.any(v <= 0) and self.sharing not in ("coupled", "delayed")):
                 raise ValueError(f"identification.lfm_hyperparameters must be a list of positive numbers, "
                                  f"got {shown(self.hyperparameters)}")
             _set(self, "hyperparameters", tuple(float(x) for x in v))

@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from bwim.estimators.lfm.kernels import CoupledPrior, LoadPrior
+from bwim.estimators.lfm.kernels import CoupledPrior, DelayedPrior, LoadPrior
 from bwim.model.statespace import Stages
 
 
@@ -96,14 +96,15 @@ def augmented_model(stages: Stages, h: float, priors, noise_std, weight_prior_st
     stages : the bridge's stages over the record (:func:`bwim.model.statespace.record_stages`).
     h : sample interval [s].
     priors : one :class:`~bwim.estimators.lfm.kernels.LoadPrior` an axle (sigma in N), or one
-        :class:`~bwim.estimators.lfm.kernels.CoupledPrior` of all axles (gains in N).
+        :class:`~bwim.estimators.lfm.kernels.CoupledPrior` or
+        :class:`~bwim.estimators.lfm.kernels.DelayedPrior` of all axles (gains in N).
     noise_std : (k,) each sensor's noise standard deviation [N m].
     weight_prior_std : s_w [N], the static weights' prior standard deviation (diffuse).
     moment_scale : g [m].  load_scale : L0 [N].
     """
     N, a, k, nb = stages.n_stages, stages.n_axles, stages.n_outputs, stages.n_states
     L0, g = float(load_scale), float(moment_scale)
-    coupled = isinstance(priors, CoupledPrior)
+    coupled = isinstance(priors, (CoupledPrior, DelayedPrior))     # one prior of all axles
     if (priors.n_axles if coupled else len(priors)) != a:
         raise ValueError(f"augmented_model: one load prior an axle ({a}), got "
                          f"{priors.n_axles if coupled else len(priors)}")

@@ -29,8 +29,8 @@ import numpy as np
 from bwim.estimate import Estimate, SolverReport
 from bwim.estimators.lfm import smoother as KS
 from bwim.estimators.lfm.augmented import augmented_model, log_likelihood_physical
-from bwim.estimators.lfm.kernels import (PARAMETERS, RESONANT_KINDS, CoupledPrior, LoadPrior, drift_norm_bound,
-                                         squarings_for)
+from bwim.estimators.lfm.kernels import (PARAMETERS, RESONANT_KINDS, CoupledPrior, DelayedPrior, LoadPrior,
+                                         delayed_continuous, drift_norm_bound, output_index, squarings_for)
 from bwim.estimators.lfm.likelihood import LFMStructure, fit, likelihood_graph
 from bwim.estimators.method_two import record_model
 from bwim.estimators.settings import LFMSettings, resolve
@@ -55,6 +55,8 @@ def parameter_bounds(settings: LFMSettings, structure: LFMStructure, z_std, L0, 
     """(lower, upper, starts) of theta (logs, internal units); starts spread the frequencies."""
     if structure.coupled:
         return _coupled_bounds(settings, structure, z_std, unit)
+    if structure.delayed:
+        return _delayed_bounds(settings, structure, z_std, unit)
     lo, hi, mid = [], [], []
     res_bounds = list(settings.resonant_bounds)
     per_group_lo, per_group_hi = [], []
@@ -104,6 +106,105 @@ def _coupled_bounds(settings: LFMSettings, structure: LFMStructure, z_std, unit)
     return np.concatenate([lo, nlo]), np.concatenate([hi, nhi])
 
 
+ROAD_BAND_HZ = 6.0
+"""With ``lfm_sharing = "delayed"`` a resonant component whose frequency's lower bound is below
+this [Hz] (a body mode) is driven by the delayed road; the others (the axle hop, whose band lies
+beyond the delay's Pade approximant at the reference speeds, and the Matern components) are each
+axle's own."""
+
+
+def axle_delays(stages, h: float) -> tuple:
+    """tau_i = (offset_i - offset_1) / speed [s] of every axle from the stages' axle positions
+    (constant speed; the positions are the axles' along the bridge at each stage)."""
+    pos = np.asarray(stages.positions, float)
+    speed = float(np.mean(np.diff(pos[:, 0]))) / h if pos.shape[0] > 1 else 0.0
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"identification.lfm_sharing: 'delayed' needs a vehicle moving forward, speed {speed:g} m/s")
+    return tuple(max(0.0, float(np.mean(pos[:, 0] - pos[:, i])) / speed) for i in range(pos.shape[1]))
+
+
+def road_components(settings: LFMSettings) -> tuple:
+    """Per component, True where the delayed road drives it (:data:`ROAD_BAND_HZ`)."""
+    bounds = iter(settings.resonant_bounds)
+    return tuple(bool(c in RESONANT_KINDS and next(bounds)[0] < ROAD_BAND_HZ) for c in settings.components)
+
+
+def delayed_structure(settings: LFMSettings, stages, h: float, k: int) -> LFMStructure:
+    """The :class:`LFMStructure` of ``lfm_sharing = "delayed"``."""
+    return LFMStructure(tuple(settings.components), stages.n_axles, k, False, False, axle_delays(stages, h),
+                        road_components(settings))
+
+
+def _delayed_bounds(settings: LFMSettings, structure: LFMStructure, z_std, unit):
+    """(lower, upper) of a delayed structure's theta: dynamics as for the shared prior, axle 1's
+    gain on its own road and the own sigmas under ``sigma_bounds`` (logs), the signed gains within
+    +-``sigma_bounds[1]``."""
+    res_bounds = iter(settings.resonant_bounds)
+    dyn = {}
+    for c, kind in enumerate(structure.kinds):
+        if kind in RESONANT_KINDS:
+            fb = next(res_bounds)
+            dyn[c] = ([math.log(fb[0]), math.log(settings.damping_bounds[0])],
+                      [math.log(fb[1]), math.log(settings.damping_bounds[1])])
+        else:
+            dyn[c] = ([math.log(settings.length_bounds[0])], [math.log(settings.length_bounds[1])])
+    lo, hi = [], []
+    slo, shi = np.log(settings.sigma_bounds)
+    c = -1
+    for name, signed in structure._delayed_names():
+        head = name.split(": ")[0]
+        if head in ("road", "own"):
+            cc = int(name.split(" ")[-2]) - 1
+            if cc != c:
+                c, r = cc, 0
+            lo.append(dyn[c][0][r])
+            hi.append(dyn[c][1][r])
+            r += 1
+        elif signed:
+            lo.append(-settings.sigma_bounds[1] / structure.signed_unit)
+            hi.append(settings.sigma_bounds[1] / structure.signed_unit)
+        else:
+            lo.append(slo)
+            hi.append(shi)
+    nlo = np.log(np.maximum(settings.noise_bounds[0] * z_std / unit, 1e-12))
+    nhi = np.log(np.maximum(settings.noise_bounds[1] * z_std / unit, 2e-12))
+    return np.concatenate([lo, nlo]), np.concatenate([hi, nhi])
+
+
+def _delayed_starts(first_theta, structure: LFMStructure, lo, hi):
+    """A delayed fit's start from the shared prior's maximum ``first_theta`` (same components):
+    its dynamics and noise kept, each axle driven by its own road (axle j from road j in phase)
+    and its residual with half the shared variance each, no cross gains, the own components'
+    sigmas the shared one."""
+    th = list(first_theta)
+    out, i = [], 0
+    a = structure.n_axles
+    for kind, rd in zip(structure.kinds, structure.road):
+        nd = len(PARAMETERS[kind]) - 1
+        out += th[i:i + nd]
+        ls = th[i + nd]
+        i += nd + 1
+        m = 3 if kind == "matern52" else 2
+        if rd:
+            # sigma split evenly between each axle's own road and its residual: the shared
+            # prior's variances, half of each axle's load coherent with the others'
+            half = ls - 0.5 * math.log(2.0)
+            for j in range(a):
+                for ii in (ii for ii in range(a) if structure.takes(j, ii)):
+                    if ii == j == 0:
+                        out.append(half)
+                    else:           # on the component's load state (a band-pass mode's is its second)
+                        g = [0.0] * m
+                        if ii == j:
+                            g[output_index(kind)] = math.exp(half) / structure.signed_unit
+                        out += g
+            out += [half] * a
+        else:
+            out += [ls] * a
+    out += th[i:]
+    return [np.clip(np.asarray(out, float), lo, hi)]
+
+
 def _starts(structure, lo, hi, noise_guess, count):
     """Start points: frequencies and length scales at 1/2, then 0.85, 0.15, 0.3, 0.7 of their
     log range, damping 0.1, sigma 5 % of the load scale, the noise at its first guess.  The
@@ -140,6 +241,10 @@ def _coupled_starts(settings, structure, stages, h, Fpart, g, z, unit, L0, z_std
     sgraph = graph_for(shared, stages, h, shi)
     sp = sgraph.pack(Fpart, stages.Q / g, stages.G, stages.D / g, z / unit, settings.weight_prior_std / L0)
     first = fit(sgraph, sp, _starts(shared, slo, shi, noise_guess, settings.starts), slo, shi)
+    if structure.delayed:
+        if not first.success:
+            return [np.clip(lo + 0.5 * (hi - lo), lo, hi)]
+        return _delayed_starts(first.theta, structure, lo, hi)
     if not first.success:
         return _starts(structure, lo, hi, noise_guess, settings.starts)
     th = list(first.theta)
@@ -159,6 +264,12 @@ def _coupled_starts(settings, structure, stages, h, Fpart, g, z, unit, L0, z_std
 def priors_from_values(structure: LFMStructure, values, L0: float, unit: float):
     """(per-axle LoadPrior with sigma in N, or one CoupledPrior with gains in N; noise std [N m])
     from theta's values (internal)."""
+    if structure.delayed:
+        rk, rdyn, gains, ok, odyn, osig, noise = structure.split_delayed(list(values))
+        prior = DelayedPrior(rk, rdyn, tuple(tuple(tuple(tuple(v * L0 for v in gi) for gi in gj) for gj in gc)
+                                             for gc in gains),
+                             ok, odyn, tuple(tuple(v * L0 for v in sg) for sg in osig), structure.delays)
+        return prior, np.asarray(noise, float) * unit
     if structure.coupled:
         dyn, gains, resid, noise = structure.split_coupled(list(values))
         prior = CoupledPrior(structure.kinds, dyn, tuple(tuple(tuple(v * L0 for v in gi) for gi in g) for g in gains),
@@ -176,6 +287,15 @@ def priors_from_values(structure: LFMStructure, values, L0: float, unit: float):
 def graph_for(structure: LFMStructure, stages, h: float, hi):
     """The likelihood graph of ``stages`` (cached), its Taylor exponential's squarings set by the
     upper bounds ``hi`` (logs) so that every admissible hyperparameter is discretised exactly."""
+    if structure.delayed:
+        # the road block's Van Loan matrix [[-F, B B^T], [0, F^T]] at the dynamics' upper bounds
+        rk, rdyn, _, ok, odyn, _, _ = structure.split_delayed(list(np.exp(hi)))
+        bound = max([drift_norm_bound(kd, (*d, 1.0)) for kd, d in zip(ok, odyn)] + [0.0])
+        if rk:
+            Fr, Br = delayed_continuous(rk, rdyn, structure.delays)
+            bound = max(bound, float(np.abs(Fr).sum(axis=0).max() + np.abs(Br @ Br.T).sum(axis=0).max()))
+        return likelihood_graph(structure, stages.n_states, stages.n_stages, h, squarings_for(2 * bound * h),
+                                stages.F_blocks is not None)
     if structure.coupled:
         upper = [(*d, 1.0) for d in structure.split_coupled(list(np.exp(hi)))[0]]
     else:
@@ -217,8 +337,11 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         L0 = float(np.abs(z).max() / g / stages.n_axles) or 1.0
     unit = g * L0
     k = stages.n_outputs
-    structure = LFMStructure(tuple(settings.components), stages.n_axles, k, settings.sharing == "shared",
-                             settings.sharing == "coupled")
+    if settings.sharing == "delayed":
+        structure = delayed_structure(settings, stages, h, k)
+    else:
+        structure = LFMStructure(tuple(settings.components), stages.n_axles, k, settings.sharing == "shared",
+                                 settings.sharing == "coupled")
     z_std = np.maximum(z.std(axis=0), 1e-300)
     lo, hi = parameter_bounds(settings, structure, z_std, L0, unit)
     noise_guess = np.clip(0.5 * res_std / unit, np.exp(lo[-k:]), np.exp(hi[-k:]))
@@ -237,7 +360,7 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         if np.any((v <= 0) & ~signed):
             raise ValueError(f"identification.lfm_hyperparameters: {', '.join(n for n, x, sg in zip(names, v, signed) if x <= 0 and not sg)} "
                              f"must be positive, got {shown(v.tolist())}")
-        theta = np.where(signed, v * scale, np.log(np.where(signed, 1.0, v * scale)))
+        theta = np.where(signed, v * scale / structure.signed_unit, np.log(np.where(signed, 1.0, v * scale)))
         rule = "given"
         ll_int = None
     else:
@@ -245,7 +368,7 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         Fpart = np.column_stack(stages.F_blocks) if stages.F_blocks is not None else stages.F
         p = graph.pack(Fpart, stages.Q / g, stages.G, stages.D / g, z / unit, settings.weight_prior_std / L0)
         starts = _starts(structure, lo, hi, noise_guess, settings.starts)
-        if structure.coupled:
+        if structure.coupled or structure.delayed:
             starts = _coupled_starts(settings, structure, stages, h, Fpart, g, z, unit, L0, z_std, noise_guess, lo, hi)
         result = fit(graph, p, starts, lo, hi)
         statuses, cov, at_bound, iters = result.statuses, result.covariance, result.at_bound, result.iterations
@@ -253,7 +376,7 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
             theta = result.theta
         else:
             # coupled: its start is the shared prior's maximum (a fitted prior), else the bounds' middle
-            theta = starts[0] if structure.coupled else _starts(structure, lo, hi, noise_guess, 1)[0]
+            theta = starts[0] if (structure.coupled or structure.delayed) else _starts(structure, lo, hi, noise_guess, 1)[0]
             fallback = True
         ll_int = result.loglik
         rule = "maximum likelihood"
@@ -280,7 +403,7 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         "axle_weights_covariance_N2": wcov.tolist(),
         "lfm_hyperparameter_names": names,
         "lfm_hyperparameters": phys.tolist(),
-        "lfm_hyperparameter_se": (None if cov is None else (np.where(structure.signed(), physical_values(
+        "lfm_hyperparameter_se": (None if cov is None else (np.where(structure.signed(), structure.signed_unit * physical_values(
             names, np.ones_like(phys), L0, unit), phys) * np.sqrt(np.diag(cov))).tolist()),
         "lfm_hyperparameters_at_bound": [n for n, b in zip(names, at_bound) if b],
         "lfm_hyperparameter_bound_sides": [("lower" if th - a < b - th else "upper")
@@ -296,6 +419,8 @@ def identify_lfm(problem, record, settings: LFMSettings | None = None, **options
         "lfm_state_blocks": am.blocks(),
         "lfm_components": list(structure.kinds),
         "lfm_sharing": settings.sharing,
+        **({"lfm_axle_delays_s": list(structure.delays), "lfm_road_components": list(structure.road)}
+           if structure.delayed else {}),
         "samples_on_span": stages.active.sum(axis=0).tolist(),
     })
     status = "fallback" if fallback else ("given" if rule == "given" else "Solve_Succeeded")

@@ -415,3 +415,286 @@ class CoupledPrior:
                                                      for k, d in zip(self.kinds, self.dynamics)]))
         H = self.load_map()
         return np.array([H @ scipy.linalg.expm(F * float(t)) @ P @ H.T for t in np.atleast_1d(lags)])
+
+
+# ====================================================================== the delayed-road prior
+PADE_ORDER = 8
+"""The order of the all-pass Pade approximant of the rear axles' road delay (even).  Its phase is
+within 1e-3 rad of the delay's for omega tau <= 8.9, 1e-2 rad for omega tau <= 10.6 and 0.1 rad
+for omega tau <= 12.9 (its magnitude is exact at every frequency: it is all-pass)."""
+
+
+def pade_delay(tau: float, order: int = PADE_ORDER):
+    """A state-space all-pass Pade approximant [n/n] of the delay ``e^(-s tau)``: (A, B, C, D).
+
+    The denominator's roots (all complex for an even order) give a cascade of second-order
+    all-pass sections ``(s^2 - 2 a s + b) / (s^2 + 2 a s + b) = 1 - 4 a s / (s^2 + 2 a s + b)``,
+    each with the scaled states of a resonant mode (w0 = sqrt(b)): ``x' = [[0, w0], [-w0, -2a]] x
+    + [0, 1] u_k``, ``y_k = u_k - 4 a x_2``, ``u_{k+1} = y_k``.  NumPy (tau is known from the
+    geometry, not a hyperparameter).  tau = 0: the identity (no states).
+    """
+    if order % 2 or order < 2:
+        raise ValueError(f"pade_delay: an even order >= 2, got {order}")
+    if tau <= 0:
+        return np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), np.ones((1, 1))
+    n = order
+    c = [math.factorial(2 * n - k) * math.factorial(n) / (math.factorial(2 * n) * math.factorial(k)
+                                                          * math.factorial(n - k)) for k in range(n + 1)]
+    roots = np.roots(c[::-1]) / tau
+    roots = roots[roots.imag > 0]
+    roots = roots[np.argsort(np.abs(roots))]
+    A = np.zeros((n, n))
+    B = np.zeros((n, 1))
+    C = np.zeros((1, n))
+    for k, r in enumerate(roots):
+        a, w0 = -r.real, abs(r)
+        i = 2 * k
+        A[i:i + 2, i:i + 2] = [[0.0, w0], [-w0, -2 * a]]
+        B[i + 1, 0] = 1.0
+        for j in range(k + 1, len(roots)):      # later sections' input carries this one's -4 a x_2
+            A[2 * j + 1, i + 1] = -4 * a
+        C[0, i + 1] = -4 * a
+    return A, B, C, np.ones((1, 1))
+
+
+def _road_unit(kind, dyn):
+    """(F, L) of a component at unit standard deviation: ``s' = F s + L w``, w unit white noise."""
+    F, Lq, _ = component(kind, (*dyn, 1.0))
+    m = state_size(kind)
+    L = _mat([[0.0 * dyn[0]]] * (m - 1) + [[_sqrt(Lq[m - 1, m - 1])]])
+    return F, L
+
+
+def _sqrt(v):
+    if isinstance(v, (int, float, np.floating)):
+        return math.sqrt(v)
+    import casadi as ca
+
+    return ca.sqrt(v)
+
+
+def delayed_continuous(road_kinds, road_dyn, delays, order: int = PADE_ORDER):
+    """(Fr, Br): the road block's drift and its one white input's column (NumPy or CasADi).
+
+    States: the Pade approximants of axles 2..a's delays (:func:`pade_delay`), then per road
+    component c its copies driven by each axle's input ``u_i`` (u_1 = w, u_i = w delayed by
+    ``delays[i]``).  The delay commutes with the components' filters, so one approximant an axle
+    serves every component."""
+    pades = [pade_delay(t, order) for t in delays[1:]]
+    npd = sum(p[0].shape[0] for p in pades)
+    a = len(delays)
+    units = [_road_unit(k, d) for k, d in zip(road_kinds, road_dyn)]
+    sizes = [npd] + [state_size(k) for k in road_kinds for _ in range(a)]
+    n = sum(sizes)
+    symbolic = not all(isinstance(v, (int, float, np.floating)) for d in road_dyn for v in d)
+    if symbolic:
+        import casadi as ca
+
+        Fr, Br = ca.MX.zeros(n, n), ca.MX.zeros(n, 1)
+    else:
+        Fr, Br = np.zeros((n, n)), np.zeros((n, 1))
+    i = 0
+    offs = []
+    for A, B, C, D in pades:
+        m = A.shape[0]
+        Fr[i:i + m, i:i + m] = A
+        Br[i:i + m, 0] = B[:, 0]
+        offs.append((i, m, C))
+        i += m
+    for (F, L), kind in zip(units, road_kinds):
+        m = state_size(kind)
+        for ax in range(a):
+            Fr[i:i + m, i:i + m] = F
+            if ax == 0:
+                Br[i:i + m, 0:1] = L
+            else:
+                j, mp, C = offs[ax - 1]
+                Br[i:i + m, 0:1] = L        # D = 1: the approximant's feedthrough
+                Fr[i:i + m, j:j + mp] = _matmul(L, C) if symbolic else L @ C
+            i += m
+    return Fr, Br
+
+
+def delayed_blocks(road_kinds, road_dyn, gains, own_kinds, own_dyn, own_sigma, delays, h: float,
+                   squarings: int | None = None, order: int = PADE_ORDER):
+    """(Ad, Qd, P_inf, Hd) of every axle's dynamic states under a delayed-road prior
+    (:class:`DelayedPrior`), NumPy or CasADi.
+
+    The state is [the road block (:func:`delayed_continuous`); each own component's copy per
+    axle, axle-major within the component].  The road block is discretised as one system (Van
+    Loan: its input is one white noise) and its stationary covariance solves the continuous
+    Lyapunov equation ``F P + P F^T + B B^T = 0`` (a Kronecker solve, differentiable); the own
+    components are each axle's independent processes.  ``Hd`` (a, n) maps the states to the axles'
+    dynamic loads: axle j's load is ``sum_c sum_i gains[c][j][i] . s_ci`` + its own components'
+    first states scaled by ``own_sigma[c][j]``.
+    """
+    a = len(delays)
+    Fr, Br = delayed_continuous(road_kinds, road_dyn, delays, order)
+    nr = Fr.shape[0]
+    symbolic = not isinstance(Fr, np.ndarray)
+    if symbolic:
+        import casadi as ca
+
+        Lq = ca.mtimes(Br, Br.T)
+        K = ca.kron(ca.MX.eye(nr), Fr) + ca.kron(Fr, ca.MX.eye(nr))
+        Pr = ca.reshape(ca.solve(K, -ca.vec(Lq)), nr, nr)
+        Pr = 0.5 * (Pr + Pr.T)
+    else:
+        import scipy.linalg
+
+        Lq = Br @ Br.T
+        Pr = scipy.linalg.solve_continuous_lyapunov(Fr, -Lq)
+        Pr = 0.5 * (Pr + Pr.T)
+    Adr, Qdr = van_loan(Fr, Lq, h, squarings)
+    npd = nr - sum(state_size(k) for k in road_kinds) * a
+    Ads, Qds, Ps = [Adr], [Qdr], [Pr]
+    rows = [[] for _ in range(a)]
+    # the road block's load rows: the gains on the first two states of each copy
+    for j in range(a):
+        rows[j].append(_gain_row(road_kinds, gains, j, a, npd, symbolic))
+    for kind, dyn, sig in zip(own_kinds, own_dyn, own_sigma):
+        F, Lq1, P1 = component(kind, (*dyn, 1.0))
+        Ad1, Qd1 = van_loan(F, Lq1, h, squarings)
+        m = state_size(kind)
+        for i in range(a):
+            Ads.append(Ad1)
+            Qds.append(Qd1)
+            Ps.append(P1)
+            for j in range(a):
+                rows[j].append(_first_row(kind, sig[i] if i == j else 0.0, symbolic))
+    Ad = _diagcat(Ads, None)
+    Qd = _diagcat(Qds, None)
+    P = _diagcat(Ps, None)
+    if symbolic:
+        import casadi as ca
+
+        Hd = ca.vertcat(*[ca.horzcat(*r) for r in rows])
+    else:
+        Hd = np.vstack([np.concatenate(r, axis=1) for r in rows])
+    return Ad, 0.5 * (Qd + Qd.T), P, Hd
+
+
+def _gain_row(road_kinds, gains, j, a, npd, symbolic):
+    vals = [0.0] * npd
+    for c, kind in enumerate(road_kinds):
+        m = state_size(kind)
+        for i in range(a):
+            g = gains[c][j][i]
+            if len(g) == 1:         # one gain: on the component's load state (output_index)
+                row = [0.0] * m
+                row[output_index(kind)] = g[0]
+                vals += row
+            else:                   # in-phase, quadrature, ...: on the states in order
+                vals += list(g) + [0.0] * (m - len(g))
+    if symbolic:
+        import casadi as ca
+
+        return ca.horzcat(*[ca.MX(v) if isinstance(v, float) else v for v in vals])
+    return np.array([vals], float)
+
+
+def _first_row(kind, v, symbolic):
+    """The load row of an own component: sigma v on its load state (output_index)."""
+    m, o = state_size(kind), output_index(kind)
+    if symbolic:
+        import casadi as ca
+
+        return ca.horzcat(ca.MX.zeros(1, o), v if not isinstance(v, float) else ca.MX(v), ca.MX.zeros(1, m - 1 - o))
+    row = np.zeros((1, m))
+    row[0, o] = v
+    return row
+
+
+@dataclass(frozen=True)
+class DelayedPrior:
+    """A delayed-road prior of all axles' dynamic loads: one latent road input, delayed per axle.
+
+    One white noise w (the road met by axle 1) and its copies ``u_i = w(t - delays[i])`` (the
+    road axle i meets ``delays[i] = (offset_i - offset_1) / speed`` later, an all-pass Pade
+    approximant, :func:`pade_delay`) drive each road component (kind, dynamics ``road_dyn[c]``,
+    unit standard deviation); axle j's load takes every axle's input through its own gains
+    ``gains[c][j][i]`` (in-phase, quadrature, ... [N]: the vehicle couples both wheels' road
+    into both axle loads), plus its own components (``own_kinds``, dynamics ``own_dyn``, its own
+    standard deviation ``own_sigma[c][j]`` [N]), independent of the road's (the axle hop, whose
+    band lies beyond the approximant's; and each road component's residual, an own component of
+    its dynamics: :meth:`bwim.estimators.lfm.likelihood.LFMStructure.split_delayed`).  The cross-spectrum of the loads then turns its phase
+    with frequency as the delay does, which a constant gain per mode (:class:`CoupledPrior`)
+    matches only near each mode's peak.
+    """
+
+    road_kinds: tuple
+    road_dyn: tuple
+    gains: tuple
+    own_kinds: tuple
+    own_dyn: tuple
+    own_sigma: tuple
+    delays: tuple
+    order: int = PADE_ORDER
+
+    def __post_init__(self):
+        a = len(self.delays)
+        if a < 1 or self.delays[0] != 0 or not all(math.isfinite(t) and t >= 0 for t in self.delays):
+            raise ValueError(f"DelayedPrior: delays start at 0 (axle 1) and are >= 0, got {self.delays}")
+        if not (len(self.road_kinds) == len(self.road_dyn) == len(self.gains)) or \
+                not (len(self.own_kinds) == len(self.own_dyn) == len(self.own_sigma)):
+            raise ValueError("DelayedPrior: one dynamics and gains (sigma) entry per component")
+        for k, dyn in zip(self.road_kinds + self.own_kinds, self.road_dyn + self.own_dyn):
+            if k not in COMPONENT_KINDS:
+                raise ValueError(f"identification.lfm_components: unknown component {k!r}")
+            if len(dyn) != len(PARAMETERS[k]) - 1 or not all(math.isfinite(v) and v > 0 for v in dyn):
+                raise ValueError(f"DelayedPrior: component {k!r} dynamics {PARAMETERS[k][:-1]}, positive, got {dyn}")
+        for k, g in zip(self.road_kinds, self.gains):
+            if len(g) != a or any(len(gj) != a or any(not 1 <= len(gi) <= state_size(k) for gi in gj) for gj in g):
+                raise ValueError(f"DelayedPrior: road component {k!r} needs {a} x {a} gain rows of 1..{state_size(k)}")
+            if not all(math.isfinite(v) for gj in g for gi in gj for v in gi):
+                raise ValueError(f"DelayedPrior: road component {k!r} gains must be finite")
+        for k, s in zip(self.own_kinds, self.own_sigma):
+            if len(s) != a or not all(math.isfinite(v) and v >= 0 for v in s):
+                raise ValueError(f"DelayedPrior: own component {k!r} needs {a} sigmas >= 0")
+
+    @property
+    def n_axles(self) -> int:
+        return len(self.delays)
+
+    @property
+    def n_states(self) -> int:
+        a = self.n_axles
+        npd = sum(self.order for t in self.delays[1:] if t > 0)
+        return npd + a * sum(state_size(k) for k in self.road_kinds + self.own_kinds)
+
+    def scaled(self, L0: float) -> "DelayedPrior":
+        """The same prior with gains and own sigmas divided by L0 (internal units)."""
+        return DelayedPrior(self.road_kinds, self.road_dyn,
+                            tuple(tuple(tuple(tuple(v / L0 for v in gi) for gi in gj) for gj in g) for g in self.gains),
+                            self.own_kinds, self.own_dyn, tuple(tuple(v / L0 for v in s) for s in self.own_sigma),
+                            self.delays, self.order)
+
+    def _blocks(self, h):
+        return delayed_blocks(self.road_kinds, self.road_dyn, self.gains, self.own_kinds, self.own_dyn,
+                              self.own_sigma, self.delays, h, None, self.order)
+
+    def load_map(self) -> np.ndarray:
+        """(a, n): each axle's dynamic load from the states (the gains)."""
+        return self._blocks(1.0)[3]
+
+    def discrete(self, h: float):
+        """(Ad, Qd, P_inf, Hd): the exact discrete model of the Pade system over h [s]."""
+        return self._blocks(h)
+
+    def continuous(self):
+        """(F, B B^T, P_inf, Hd) of the whole dynamic state (block diagonal road and own parts)."""
+        _, _, P, Hd = self._blocks(1.0)
+        Fr, Br = delayed_continuous(self.road_kinds, self.road_dyn, self.delays, self.order)
+        Fs, Ls = [Fr], [Br @ Br.T]
+        for kind, dyn in zip(self.own_kinds, self.own_dyn):
+            F, Lq, _ = component(kind, (*dyn, 1.0))
+            Fs += [F] * self.n_axles
+            Ls += [Lq] * self.n_axles
+        return _blkdiag(Fs), _blkdiag(Ls), P, Hd
+
+    def covariance(self, lags) -> np.ndarray:
+        """k_ij(tau) = Cov(d_i(t + tau), d_j(t)) [N^2] at lags tau >= 0 [s]: (len(lags), a, a)."""
+        import scipy.linalg
+
+        F, _, P, H = self.continuous()
+        return np.array([H @ scipy.linalg.expm(F * float(t)) @ P @ H.T for t in np.atleast_1d(lags)])

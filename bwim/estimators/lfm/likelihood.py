@@ -34,6 +34,10 @@ from bwim.estimators.lfm.kernels import (PARAMETERS, component, coupled_blocks, 
                                          state_size)
 
 
+DELAYED_GAIN_UNIT = 0.05
+"""The unit of a delayed structure's signed gains in theta (:attr:`LFMStructure.signed_unit`)."""
+
+
 @dataclass(frozen=True)
 class LFMStructure:
     """What the likelihood graph is built for (a cache key with the record's length).
@@ -47,16 +51,94 @@ class LFMStructure:
     n_sensors: int
     shared: bool = True
     coupled: bool = False
+    delays: tuple | None = None
+    road: tuple = ()
+    cross: bool = False
+
+    @property
+    def delayed(self) -> bool:
+        """A delayed-road prior (:class:`~bwim.estimators.lfm.kernels.DelayedPrior`): ``delays``
+        [s] of the axles (0 for axle 1), ``road`` per component True where the delayed road drives
+        it, False where each axle has its own; ``cross``: every axle takes every axle's road
+        through its own gains (else each axle its own road only; :meth:`takes`)."""
+        return self.delays is not None
 
     @property
     def groups(self) -> int:
-        return 1 if (self.shared or self.coupled) else self.n_axles
+        return 1 if (self.shared or self.coupled or self.delayed) else self.n_axles
 
     @property
     def per_group(self) -> int:
         if self.coupled:
             return len(self._coupled_names())
+        if self.delayed:
+            return len(self._delayed_names())
         return sum(len(PARAMETERS[k]) for k in self.kinds)
+
+    def takes(self, j: int, i: int) -> bool:
+        """Whether axle j's load takes axle i's road (a delayed structure's gain exists)."""
+        return self.cross or i == j
+
+    def _delayed_names(self) -> list[tuple[str, bool]]:
+        """(name, signed) of the delayed-road prior's parameters: per road component its
+        dynamics, the gains of every axle on every axle's road (axle 1 on its own road in phase only,
+        positive: it fixes the latent road's sign; the rest signed) and every axle's residual
+        sigma (its own part of the same dynamics, so the axles' loads are not fully coherent and
+        the independent-axle prior is nested), per own component its dynamics and every axle's sigma."""
+        out = []
+        quad = ("gain_n", "quadrature_gain_n", "quadrature2_gain_n")
+        a = self.n_axles
+        for c, (k, rd) in enumerate(zip(self.kinds, self.road)):
+            who = "road" if rd else "own"
+            out += [(f"{who}: {k} {c + 1} {p}", False) for p in PARAMETERS[k][:-1]]
+            if rd:
+                for j in range(a):
+                    for i in (i for i in range(a) if self.takes(j, i)):
+                        for p in range(1 if (i == j == 0) else state_size(k)):
+                            out.append((f"axle {j + 1} from road {i + 1}: {k} {c + 1} {quad[p]}", (i, j) != (0, 0)))
+                out += [(f"axle {j + 1}: {k} {c + 1} residual_sigma_n", False) for j in range(a)]
+            else:
+                out += [(f"axle {j + 1}: {k} {c + 1} sigma_n", False) for j in range(a)]
+        return out
+
+    def split_delayed(self, values):
+        """(road kinds, road dynamics, gains, own kinds, own dynamics, own sigmas, noise) of a
+        delayed structure from theta's values, in the layout of
+        :func:`~bwim.estimators.lfm.kernels.delayed_blocks`; a road component's residuals are
+        an own component of its dynamics, so the own components are every component in order."""
+        a = self.n_axles
+        rk, rdyn, gains, ok, odyn, osig = [], [], [], [], [], []
+        i = 0
+        for k, rd in zip(self.kinds, self.road):
+            nd = len(PARAMETERS[k]) - 1
+            dyn = tuple(values[i + r] for r in range(nd))
+            i += nd
+            if rd:
+                g = []
+                for j in range(a):
+                    row = []
+                    for ii in range(a):
+                        if not self.takes(j, ii):
+                            row.append((0.0,))
+                            continue
+                        m = 1 if (ii == j == 0) else state_size(k)
+                        row.append(tuple(values[i + r] for r in range(m)))
+                        i += m
+                    g.append(tuple(row))
+                rk.append(k)
+                rdyn.append(dyn)
+                gains.append(tuple(g))
+                ok.append(k)
+                odyn.append(dyn)
+                osig.append(tuple(values[i + r] for r in range(a)))
+                i += a
+            else:
+                ok.append(k)
+                odyn.append(dyn)
+                osig.append(tuple(values[i + r] for r in range(a)))
+                i += a
+        noise = [values[i + s] for s in range(self.n_sensors)]
+        return tuple(rk), tuple(rdyn), tuple(gains), tuple(ok), tuple(odyn), tuple(osig), noise
 
     def _coupled_names(self) -> list[tuple[str, bool]]:
         """(name, signed) of the coupled prior's parameters (:class:`~bwim.estimators.lfm.kernels.
@@ -76,16 +158,27 @@ class LFMStructure:
     def signed(self) -> tuple:
         """Per parameter of theta: True where theta is the value itself (a signed gain), False
         where it is the log of the value."""
+        if self.delayed:
+            return tuple(sg for _, sg in self._delayed_names()) + (False,) * self.n_sensors
         if not self.coupled:
             return (False,) * self.n_theta
         return tuple(sg for _, sg in self._coupled_names()) + (False,) * self.n_sensors
 
+    @property
+    def signed_unit(self) -> float:
+        """The unit of theta's signed entries (internal load units): a delayed structure's gains
+        are ``signed_unit * theta``, of order one at a gain of a few per cent of the load scale
+        (the logs' order), which keeps the limited-memory Hessian's scaling even."""
+        return DELAYED_GAIN_UNIT if self.delayed else 1.0
+
     def values(self, theta):
-        """The values from theta (exp of the logs, the signed gains as they are; NumPy or CasADi)."""
+        """The values from theta (exp of the logs, the signed gains times :attr:`signed_unit`;
+        NumPy or CasADi)."""
         sg = self.signed()
+        u = self.signed_unit
         if isinstance(theta, np.ndarray):
-            return np.where(sg, theta, np.exp(np.where(sg, 0.0, theta)))
-        return [theta[i] if sg[i] else ca.exp(theta[i]) for i in range(self.n_theta)]
+            return np.where(sg, u * theta, np.exp(np.where(sg, 0.0, theta)))
+        return [u * theta[i] if sg[i] else ca.exp(theta[i]) for i in range(self.n_theta)]
 
     def split_coupled(self, values):
         """(dynamics, gains, residual, noise) of a coupled structure from theta's values, in the
@@ -118,6 +211,9 @@ class LFMStructure:
         return sum(state_size(k) for k in self.kinds)
 
     def names(self) -> list[str]:
+        if self.delayed:
+            return [nm for nm, _ in self._delayed_names()] + [f"sensor {s + 1} noise_std_Nm"
+                                                               for s in range(self.n_sensors)]
         if self.coupled:
             return [nm for nm, _ in self._coupled_names()] + [f"sensor {s + 1} noise_std_Nm"
                                                                for s in range(self.n_sensors)]
@@ -189,6 +285,8 @@ def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function
     adjoint hold about half the instructions of the full matrices'.
     """
     a, k, m = structure.n_axles, structure.n_sensors, structure.dyn_states
+    if structure.delayed:
+        return _delayed_step_function(structure, nb, modal)
     Hl = ca.DM(_hl(structure))
     n = nb + Hl.shape[1]
     tri = _lower(n)
@@ -247,6 +345,112 @@ def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function
     M = ca.mtimes(Pf, A.T)
     Pn = ca.vertcat(*[ca.mtimes(A[i, :], M[:, j]) + Qp[i, j] for i, j in tri])
     return ca.Function("lfm_filter_step", [x, Pv, G, D, z, Ad, Qd, R, Fb, Q], [xn, Pn, ll])
+
+
+def delayed_patterns(structure: LFMStructure):
+    """The sparsity of a delayed structure's (Adyn, Qdyn, Hd) (NumPy booleans), from the
+    structure alone (a numerical evaluation's exact zeros may depend on the BLAS's summation order,
+    and the compiled step is named by its code): the road block's transition is each Pade
+    approximant's block, each copy's own block and, for a later axle's road, its approximant's
+    columns; its noise is dense (one white input); the own components' blocks are diagonal; Hd
+    holds the gains (axle 1 on its own road in phase only) and the own sigmas."""
+    from bwim.estimators.lfm.kernels import PADE_ORDER
+
+    a = structure.n_axles
+    pades = [PADE_ORDER if t > 0 else 0 for t in structure.delays[1:]]
+    npd = sum(pades)
+    road = [k for k, r in zip(structure.kinds, structure.road) if r]
+    own = list(structure.kinds)           # a road component's residuals, the own components (split_delayed)
+    nr = npd + a * sum(state_size(k) for k in road)
+    n = nr + a * sum(state_size(k) for k in own)
+    mA = np.zeros((n, n), bool)
+    mQ = np.zeros((n, n), bool)
+    mH = np.zeros((a, n), bool)
+    p0 = np.cumsum([0] + pades)
+    for i in range(a - 1):
+        mA[p0[i]:p0[i + 1], p0[i]:p0[i + 1]] = True
+    mQ[:nr, :nr] = True
+    r = npd
+    for k in road:
+        m = state_size(k)
+        for i in range(a):
+            mA[r:r + m, r:r + m] = True
+            if i > 0:
+                mA[r:r + m, p0[i - 1]:p0[i]] = True
+            for j in (j for j in range(a) if structure.takes(j, i)):
+                if i == j == 0:
+                    mH[j, r + output_index(k)] = True
+                else:
+                    mH[j, r:r + m] = True
+            r += m
+    for k in own:
+        m = state_size(k)
+        for i in range(a):
+            mA[r:r + m, r:r + m] = True
+            mQ[r:r + m, r:r + m] = True
+            mH[i, r + output_index(k)] = True
+            r += m
+    return mA, mQ, mH
+
+
+def _sparse_sym(name, mask):
+    r, c = np.nonzero(mask)
+    sp = ca.Sparsity.triplet(mask.shape[0], mask.shape[1], r.tolist(), c.tolist())
+    return ca.SX.sym(name, sp), sp
+
+
+def _delayed_step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function:
+    """The filter step of a delayed-road structure: as :func:`_step_function`, with the dynamic
+    block's transition, noise and load map (which holds the gains) full inputs of their sparsity:
+    (x, P, G_j, D_j, z_j, Adyn, Qdyn, Hd, R, F, Q) -> (x+, P+, log p(z_j))."""
+    a, k = structure.n_axles, structure.n_sensors
+    mA, mQ, mH = delayed_patterns(structure)
+    nd = mA.shape[0]
+    Ad, _ = _sparse_sym("Adyn", mA)
+    Qd, _ = _sparse_sym("Qdyn", mQ | mQ.T)
+    Hd, _ = _sparse_sym("Hd", mH)
+    Hl = ca.horzcat(ca.SX.eye(a), Hd)
+    n = nb + a + nd
+    tri = _lower(n)
+    x = ca.SX.sym("x", n)
+    Pv = ca.SX.sym("P", len(tri))
+    P = _symmetric({ij: Pv[t] for t, ij in enumerate(tri)}, n)
+    G = ca.SX.sym("G", nb, a)
+    D = ca.SX.sym("D", k, a)
+    z = ca.SX.sym("z", k)
+    R = ca.SX.sym("R", k)
+    if modal:
+        Fb = ca.SX.sym("Fblocks", nb // 2, 4)
+        F = ca.blockcat([[ca.diag(Fb[:, 0]), ca.diag(Fb[:, 1])], [ca.diag(Fb[:, 2]), ca.diag(Fb[:, 3])]])
+    else:
+        Fb = ca.SX.sym("F", nb, nb)
+        F = Fb
+    Q = ca.SX.sym("Q", k, nb)
+    C = ca.horzcat(Q, ca.mtimes(D, Hl))
+    CP = ca.mtimes(C, P)
+    S = ca.mtimes(CP, C.T) + ca.diag(R)
+    L = _chol(S, k)
+    e = z - ca.mtimes(C, x)
+    Wr, yr = [], []
+    for i in range(k):
+        w_i = CP[i, :]
+        y_i = e[i]
+        for r in range(i):
+            w_i = w_i - L[i][r] * Wr[r]
+            y_i = y_i - L[i][r] * yr[r]
+        Wr.append(w_i / L[i][i])
+        yr.append(y_i / L[i][i])
+    W = ca.vertcat(*Wr)
+    y = ca.vertcat(*yr)
+    ll = -sum(ca.log(L[i][i]) for i in range(k)) - 0.5 * ca.dot(y, y) - 0.5 * k * math.log(2 * math.pi)
+    xf = x + ca.mtimes(W.T, y)
+    Pf = _symmetric({(i, j): P[i, j] - ca.dot(W[:, i], W[:, j]) for i, j in tri}, n)
+    A = ca.blockcat([[F, ca.mtimes(G, Hl)], [ca.SX.zeros(a + nd, nb), ca.diagcat(ca.SX.eye(a), Ad)]])
+    Qp = ca.diagcat(ca.SX.zeros(nb + a, nb + a), Qd)
+    xn = ca.mtimes(A, xf)
+    M = ca.mtimes(Pf, A.T)
+    Pn = ca.vertcat(*[ca.mtimes(A[i, :], M[:, j]) + Qp[i, j] for i, j in tri])
+    return ca.Function("lfm_filter_step", [x, Pv, G, D, z, Ad, Qd, Hd, R, Fb, Q], [xn, Pn, ll])
 
 
 COMPILER_FLAGS = ("-O2", "-fPIC", "-shared")
@@ -360,7 +564,14 @@ def build_graph(structure: LFMStructure, n_bridge: int, n_stages: int, h: float,
     Z = ca.reshape(parts[4], k, N)
     sw = parts[5]
     vals = structure.values(theta)
-    if structure.coupled:
+    if structure.delayed:
+        from bwim.estimators.lfm.kernels import delayed_blocks
+
+        rk, rdyn, gains, ok, odyn, osig, noise = structure.split_delayed(vals)
+        Adyn, Qdyn, Pdyn, Hd = delayed_blocks(rk, rdyn, gains, ok, odyn, osig, structure.delays, h, squarings)
+        Ps = [Pdyn]
+        n_dyn = Pdyn.shape[0]
+    elif structure.coupled:
         dyn, gains, resid, noise = structure.split_coupled(vals)
         Ad1, Qdyn, Pdyn = coupled_blocks(structure.kinds, dyn, gains, resid, h, squarings)
         Adyn = ca.repmat(Ad1, 1, a)
@@ -371,11 +582,18 @@ def build_graph(structure: LFMStructure, n_bridge: int, n_stages: int, h: float,
         Adyn = ca.horzcat(*Ads)
         Qdyn = ca.horzcat(*Qds)
     R = ca.vertcat(*[s * s for s in noise])
-    x0 = ca.MX.zeros(nb + a + a * m)
+    n_dyn = n_dyn if structure.delayed else a * m
+    x0 = ca.MX.zeros(nb + a + n_dyn)
     P0 = ca.diagcat(ca.MX.zeros(nb, nb), sw * sw * ca.MX.eye(a), *Ps)
-    n = nb + a + a * m
+    n = nb + a + n_dyn
     P0 = ca.vertcat(*[P0[i, j] for i, j in _lower(n)])
-    _, _, lls = fold(x0, P0, G, D, Z, Adyn, Qdyn, R, Fpart, Q)
+    if structure.delayed:
+        mA, mQ, mH = delayed_patterns(structure)
+        _, _, lls = fold(x0, P0, G, D, Z, ca.project(Adyn, _sparse_sym("A", mA)[1]),
+                         ca.project(Qdyn, _sparse_sym("Q", mQ | mQ.T)[1]), ca.project(Hd, _sparse_sym("H", mH)[1]),
+                         R, Fpart, Q)
+    else:
+        _, _, lls = fold(x0, P0, G, D, Z, Adyn, Qdyn, R, Fpart, Q)
     ll = ca.sum2(lls)
     loglik = ca.Function("lfm_loglik", [theta, p], [ll])
     gradient = ca.Function("lfm_loglik_gradient", [theta, p], [ca.gradient(ll, theta)])
@@ -386,7 +604,7 @@ def build_graph(structure: LFMStructure, n_bridge: int, n_stages: int, h: float,
             "ipopt.hessian_approximation": "limited-memory", "ipopt.limited_memory_max_history": 30,
             "ipopt.tol": 1e-5, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 5,
             # a coupled fit (about twice the parameters) often needs more than 100 iterations
-            "ipopt.max_iter": 200 if structure.coupled else 100}
+            "ipopt.max_iter": 200 if (structure.coupled or structure.delayed) else 100}
     solver = ca.nlpsol("lfm_hyperparameters", "ipopt", nlp, opts)
     return LikelihoodGraph(structure, nb, N, modal, loglik, gradient, solver, sum(sizes))
 
