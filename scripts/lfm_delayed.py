@@ -1,11 +1,12 @@
 """The delayed-road prior (``lfm_sharing = "delayed"``) on the reference crossings, beside the default.
 
-Per seed: load error (Eq. 3.86) / the constant baseline's, the worst static axle weight error
+Per seed (the reference set-up, 200 Hz, 5 % noise): load error (Eq. 3.86) / the constant baseline's, the worst static axle weight error
 (Eq. 3.88), the time of each identification (the default's in the same run), the log-likelihood
 of each fitted model (physical units: comparable between the priors of one record) and the load
 average.  Variants: "default" (shared, two resonant), "S3" (shared, three resonant), "C3"
 (coupled, three resonant), "D3" (delayed, three resonant: two body modes on the delayed road, each axle on its own road,
-the axle hop each axle's own), "D2" (delayed with the default components).
+the axle hop each axle's own), "D2" (delayed with the default components), "DB3" (D3 with
+band-pass body modes).
 
 Run:  python scripts/lfm_delayed.py [--cases ISO-C:10 ISO-A:20] [--seeds 1 2 3] [--variants default D3]
 """
@@ -25,7 +26,8 @@ from lfm_reference import record
 THREE = dict(components=["resonant"] * 3, frequency_bounds=[(0.5, 3.0), (1.5, 6.0), (6.0, 40.0)],
              damping_bounds=(0.02, 1.0))
 VARIANTS = {"default": {}, "S3": dict(THREE), "C3": dict(THREE, sharing="coupled"),
-            "D3": dict(THREE, sharing="delayed"), "D2": dict(sharing="delayed")}
+            "D3": dict(THREE, sharing="delayed"), "D2": dict(sharing="delayed"),
+            "DB3": dict(THREE, sharing="delayed", components=["bandpass", "bandpass", "resonant"])}
 
 
 def main(argv=None):

@@ -128,16 +128,30 @@ def test_delayed_prior_smoother_equals_the_dense_posterior_of_its_continuous_mod
     assert abs(log_likelihood_physical(f.loglik, am, z.size) - ll) <= 1e-8 * abs(ll)
 
 
-def test_delayed_likelihood_graph_equals_the_filter_and_its_gradient_finite_differences(small, monkeypatch):
+def test_a_band_pass_road_component_loads_axle_1_as_the_band_pass_kernel():
+    # axle 1's single gain sits on the band-pass mode's load state (its rate u'/w)
+    q = KN.DelayedPrior(("bandpass",), ((2.0, 0.2),), ((((1500.0,), (0.0, 0.0)), ((0.0, 0.0), (0.0, 900.0))),),
+                        (), (), (), (0.0, 0.3))
+    lags = np.linspace(0.0, 1.5, 16)
+    k = q.covariance(lags)
+    one = KN.LoadPrior(("bandpass",), ((2.0, 0.2, 1500.0),))
+    assert np.abs(k[:, 0, 0] - one.covariance(lags)).max() <= 1e-9 * 1500.0**2
+    assert np.abs(k[:, 1, 1] / 900.0**2 - one.covariance(lags) / 1500.0**2).max() <= 1e-12 + 1e-9
+
+
+@pytest.mark.parametrize("kind", ["resonant", "bandpass"])
+def test_delayed_likelihood_graph_equals_the_filter_and_its_gradient_finite_differences(small, monkeypatch, kind):
     _, rec, h, model, st = small
     # the SX step as it is (compiling its C takes ~30 s in the tests' fresh cache; the compiled
     # step is the same code, checked for the other structures in test_lfm.py), built uncached
     monkeypatch.setattr(LK, "compiled_step", lambda step: step)
     g, L0 = model.moment_scale, 2e4
-    am = augmented_model(st, h, PRIOR, NOISE, SW, g, L0)
+    prior = PRIOR if kind == "resonant" else KN.DelayedPrior(
+        (kind,), PRIOR.road_dyn, PRIOR.gains, (kind, "matern32"), PRIOR.own_dyn, PRIOR.own_sigma, PRIOR.delays)
+    am = augmented_model(st, h, prior, NOISE, SW, g, L0)
     z = rec.measured_moments / am.moment_unit
     f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, z, am.x0, am.P0)
-    structure = LK.LFMStructure(("resonant", "matern32"), 2, 3, False, False, (0.0, TAU), (True, False), cross=True)
+    structure = LK.LFMStructure((kind, "matern32"), 2, 3, False, False, (0.0, TAU), (True, False), cross=True)
     graph = LK.build_graph(structure, st.n_states, st.n_stages, h, 4, True)
     p = graph.pack(np.column_stack(st.F_blocks), st.Q / g, st.G, st.D / g, z, SW / L0)
     sg = np.asarray(structure.signed())
