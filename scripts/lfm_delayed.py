@@ -1,12 +1,13 @@
 """The delayed-road prior (``lfm_sharing = "delayed"``) on the reference crossings, beside the default.
 
-Per seed (the reference set-up, 200 Hz, 5 % noise): load error (Eq. 3.86) / the constant baseline's, the worst static axle weight error
-(Eq. 3.88), the time of each identification (the default's in the same run), the log-likelihood
-of each fitted model (physical units: comparable between the priors of one record) and the load
-average.  Variants: "default" (shared, two resonant), "S3" (shared, three resonant), "C3"
-(coupled, three resonant), "D3" (delayed, three resonant: two body modes on the delayed road, each axle on its own road,
-the axle hop each axle's own), "D2" (delayed with the default components), "DB3" (D3 with
-band-pass body modes).
+Per seed (the reference set-up, 200 Hz, 5 % noise): load error (Eq. 3.86) / the constant
+baseline's, the worst static axle weight error (Eq. 3.88), the time of each identification (the
+first variant's in the same run), the log-likelihood of each fitted model (physical units:
+comparable between the priors of one record) and the load average.  Variants: "default" (the
+default settings), "S3" (shared, three resonant components), "C3" (coupled, the same), "D3"
+(delayed, the same: two body modes on the delayed road, each axle on its own road with its
+residual, the axle hop each axle's own), "DB3" (D3 with band-pass body modes), "D2" (delayed with
+the default components).
 
 Run:  python scripts/lfm_delayed.py [--cases ISO-C:10 ISO-A:20] [--seeds 1 2 3] [--variants default D3]
 """

@@ -446,6 +446,10 @@ class LFMSettings:
         gains plus its own residual of the same dynamics; the other components each axle's own
         (:class:`bwim.estimators.lfm.kernels.DelayedPrior`,
         :data:`bwim.estimators.lfm.estimator.ROAD_BAND_HZ`; fitted from the shared prior's maximum).
+        With components bandpass, bandpass, resonant and the three-component bounds above it gives
+        0.327; 0.356 on ISO-C (seeds 1-3; 4-6; the defaults 0.390 over 1-6) and 0.489 on ISO-A
+        20 m/s (0.562), the likelihood 24.5 nats a record above the default's, at about 10x its
+        time (scripts/lfm_delayed.py).  Not the default.
     frequency_bounds : [Hz] one (lower, upper) a resonant component, TOML
         ``lfm_frequency_bounds``; default (0.5, 6) for the first, (6, 40) for the second, (0.5, 40)
         beyond.
