@@ -19,7 +19,8 @@ measured.  Times depend on the machine: the block records the date, the CPU coun
 
 Run:  python scripts/readme_tables.py [--study problems/study_grid.toml] [--out out/readme]
           [--quick]
-      python scripts/readme_tables.py --only benchmark_forward.py   # one speed table alone
+      python scripts/readme_tables.py --only benchmark_forward.py   # one script's speed tables alone
+      python scripts/readme_tables.py --accuracy                    # the accuracy table alone
 """
 from __future__ import annotations
 
@@ -167,13 +168,30 @@ def cpu_model() -> str:
     return platform.processor()
 
 
-def build_block(study_file: Path, out: Path, quick: bool) -> str:
+def accuracy_section(study_file: Path, out: Path, quick: bool, command: str = "") -> str:
+    """The accuracy part of the block: its heading, the stamp and the table."""
     cpu = cpu_model()
     stamp = (f"Measured {datetime.date.today().isoformat()} on {os.cpu_count()} CPU(s)"
              f"{f' ({cpu})' if cpu else ''}, Python "
-             f"{platform.python_version()}, by `python scripts/readme_tables.py"
+             f"{platform.python_version()}, by `python scripts/readme_tables.py{command}"
              f"{' --quick' if quick else ''}`; regenerate with it, do not edit by hand.")
-    parts = ["### Measured accuracy", "", stamp, "", accuracy_table(study_file, out), "", "### Measured speed", ""]
+    return "\n".join(["### Measured accuracy", "", stamp, "", accuracy_table(study_file, out), ""])
+
+
+def replace_accuracy_section(text: str, section: str) -> str:
+    """``text`` with the part from ``### Measured accuracy`` to ``### Measured speed`` (inside the
+    markers) replaced by ``section``; nothing else changes."""
+    head, rest = text.split(START, 1)
+    block, tail = rest.split(END, 1)
+    a, b = "### Measured accuracy", "### Measured speed"
+    if block.count(a) != 1 or block.count(b) != 1 or block.index(a) > block.index(b):
+        raise ValueError(f"README.md needs one {a!r} followed by one {b!r} between the markers")
+    i, j = block.index(a), block.index(b)
+    return f"{head}{START}{block[:i]}{section}\n{block[j:]}{END}{tail}"
+
+
+def build_block(study_file: Path, out: Path, quick: bool) -> str:
+    parts = [accuracy_section(study_file, out, quick), "### Measured speed", ""]
     for title, name, args, quick_args in SPEED_SCRIPTS:
         parts += [speed_section(title, name, quick_args if quick else args), ""]
     return "\n".join(parts)
@@ -186,7 +204,14 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repeats (for a look, not the README)")
     ap.add_argument("--only", metavar="SCRIPT",
                     help="rerun the speed tables of one script (e.g. benchmark_forward.py) and replace them alone")
+    ap.add_argument("--accuracy", action="store_true",
+                    help="rerun the study of the accuracy table and replace that table alone")
     args = ap.parse_args(argv)
+    if args.accuracy:
+        section = accuracy_section(Path(args.study).resolve(), Path(args.out), args.quick, " --accuracy")
+        README.write_text(replace_accuracy_section(README.read_text(), section))
+        print(f"updated the accuracy table of {README}")
+        return 0
     if args.only:
         found = [entry for entry in SPEED_SCRIPTS if entry[1] == args.only]
         if not found:

@@ -59,3 +59,13 @@ def test_the_readme_has_one_table_of_each_speed_script():
     for title, name, _, _ in readme_tables.SPEED_SCRIPTS:
         assert text.count(f"**{title}**") == 1, title
         assert readme_tables.replace_speed_section(text, title, name, "SECTION").count("SECTION") == 1
+
+
+def test_the_accuracy_section_is_replaced_alone():
+    S, E = readme_tables.START, readme_tables.END
+    text = (f"head\n{S}\n### Measured accuracy\n\nold stamp\n\n| old |\n\n### Measured speed\n\n"
+            f"**A** (`python scripts/a.py --x`):\n\n```text\nold a\n```\n{E}\ntail\n")
+    out = readme_tables.replace_accuracy_section(text, "### Measured accuracy\n\nnew\n")
+    assert out == text.replace("### Measured accuracy\n\nold stamp\n\n| old |\n\n", "### Measured accuracy\n\nnew\n\n")
+    with pytest.raises(ValueError, match="followed by"):
+        readme_tables.replace_accuracy_section(f"{S}\n### Measured speed\n{E}", "x")
