@@ -112,6 +112,25 @@ LIGHT_AXLE_FRACTION = 0.5
 """A vehicle's lightest axle below this fraction of its lighter neighbour's is tested as spurious
 (:func:`bwim.weighing.check_geometry`: refitted without it, compared by BIC)."""
 
+AXLE_HAC_BANDWIDTH = 2.0
+""":func:`axle_t_values`' Bartlett bandwidth in correlation times of the residual."""
+
+AXLE_DROP_T = 3.0
+"""An axle of a vehicle of three or more axles whose t-value (:func:`axle_t_values`) is below this
+is dropped by :func:`bwim.weighing.check_geometry`: its weight is not distinguishable from zero
+at three standard errors of the residual as it is (measured on the one-hour benchmark record: 29
+of the 42 two-axle trucks detected with 3-5 axles have such an axle; of the real axles of the
+three-axle and 3S2 trucks of a mixed record, ``--mix 0.6 --seed 7``, one tridem axle of 75)."""
+
+AXLE_COUNT_T = 5.0
+"""A vehicle of three or more axles left with an axle whose t-value is below this is flagged
+``axle_count_uncertain`` (:data:`WEIGH_CODES`)."""
+
+LIGHT_AXLE_T = 10.0
+"""... and one with a light axle (:data:`LIGHT_AXLE_FRACTION` of its lighter neighbour's) whose
+t-value is below this (measured on the one-hour record: five two-axle trucks at 25-30 m/s detected
+with a light middle axle, 22-28 kN between two of 50-99 kN, t 5-9)."""
+
 GEOMETRY_SCAN_SAMPLES = 400
 """:func:`geometry_offset` decimates the event to at most this many samples."""
 
@@ -137,7 +156,7 @@ CODES = ("weight_at_bound", "weight_not_finite", "weight_not_positive", "weight_
          "lfm_fit_failed", "lfm_hyperparameter_at_bound")
 """Every warning code, in the order :func:`result_warnings` checks them."""
 
-WEIGH_CODES = ("geometry_uncertain",)
+WEIGH_CODES = ("geometry_uncertain", "axle_count_uncertain")
 """Codes of ``bwim weigh``'s traffic log (besides :data:`CODES` and the joint NLP's
 :data:`bwim.estimators.geometry.CODES`):
 
@@ -147,7 +166,14 @@ speed and entry time (:data:`GEOMETRY_RESIDUAL_RATIO`), and the vehicle is weigh
 spurious axle explains the difference: its axles (count and spacings) were found at the wrong
 speed and are uncertain (measured: two-axle trucks detected with two axles 0.9-1.0 m apart
 instead of 4.26 m, gross 4.7-5.9 % light).  The gross weight is the better
-figure; the axle weights and spacings are uncertain."""
+figure; the axle weights and spacings are uncertain.
+
+``axle_count_uncertain``: an axle of the vehicle (three or more axles) is not significant against
+its standard error from the residual as it is (:data:`AXLE_COUNT_T`, :func:`axle_t_values`): the
+record cannot separate it from its neighbours or from the dynamic loads (measured: two-axle trucks
+at 25-30 m/s detected with a third axle between the two, gross within 3 %; the tridems of 3S2
+trucks, the tandems of three-axle trucks above about 23 m/s).  The gross weight stands; the axle
+count, the axle weights and the spacings are uncertain."""
 
 
 @dataclass(frozen=True)
@@ -304,6 +330,65 @@ def geometry_offset(t, moments, sigma, influence_lines, vehicles, index: int,
             best, cf, cT = float(r[i]), float(fs[i // n]), float(ts[i % n])
         hf, hT, n = 2 * hf / (n - 1), 2 * hT / (n - 1), 5
     return cf, cT, float(best), float(given)
+
+
+def _correlation_time(r) -> float:
+    """Integrated autocorrelation time [samples] of a residual ``r`` (n,): 1 + 2 sum of its
+    autocorrelation up to the first lag where it is no longer positive (1 for white noise)."""
+    x = np.asarray(r, dtype=float) - np.mean(r)
+    n = x.size
+    f = np.fft.rfft(x, 2 * n)
+    c = np.fft.irfft(f * np.conj(f))[:n]
+    if not c[0] > 0:
+        return 1.0
+    c = c / c[0]
+    stop = np.nonzero(c <= 0)[0]
+    return float(1.0 + 2.0 * np.sum(c[1:(stop[0] if stop.size else n)]))
+
+
+def axle_t_values(t, moments, sigma, influence_lines, vehicles) -> list[np.ndarray]:
+    """Each axle's weight over its standard error in Method I's unconstrained weighted fit of the
+    event (Eq. 3.58, B = diag(1/sigma_j^2), every vehicle's axles), one array a vehicle.
+
+    The standard errors are those of the residual as it is, not of white noise: the residual of a
+    static fit of a real crossing is mostly the bridge's vibration and the dynamic axle loads,
+    correlated over :data:`AXLE_HAC_BANDWIDTH` x its correlation time (measured on the benchmark
+    records: 11-30 samples at 200 Hz), and the white-noise errors (the static BIC's, which counts
+    every sample as independent) are several times too small.  The covariance is Newey & West's
+    (1987) heteroscedasticity-and-autocorrelation-consistent sandwich ``G^-1 S G^-1`` (``G = A^T
+    A``, ``S`` the Bartlett-weighted autocovariances of the scores ``sum_j a_j(t_n) r_j(t_n)``,
+    the gauges at one time one observation), the bandwidth :data:`AXLE_HAC_BANDWIDTH` times the
+    largest gauge's correlation time.  A t-value near 1 is an axle the record does not need.
+    ``vehicles`` : ``(entry_time, speed, axle_offsets)`` of each vehicle of the event."""
+    t = np.asarray(t, dtype=float)
+    sig = np.asarray(sigma, dtype=float)
+    z = np.asarray(moments, dtype=float) / sig[None, :]
+    cols = []
+    for T, v, off in vehicles:
+        off = np.asarray(off, dtype=float)
+        x = v * (t[:, None] - T) - off[None, :]
+        cols.append(np.asarray(influence_lines(x.ravel())).reshape(t.size, off.size, -1) / sig[None, None, :])
+    a = np.concatenate(cols, axis=1)                                   # (n, q, k)
+    n, q, k = a.shape
+    af = a.transpose(2, 0, 1).reshape(-1, q)
+    gram = af.T @ af
+    gram = gram + 1e-12 * np.trace(gram) * np.eye(q)
+    gi = np.linalg.inv(gram)
+    w = gi @ (af.T @ z.T.ravel())
+    r = z - np.einsum("nqk,q->nk", a, w)                               # (n, k)
+    lag = int(min(n // 4, max(1, round(AXLE_HAC_BANDWIDTH * max(_correlation_time(r[:, j]) for j in range(k))))))
+    s = np.einsum("nqk,nk->nq", a, r)                                  # the scores, one row a time
+    meat = s.T @ s
+    for l in range(1, lag + 1):
+        c = s[l:].T @ s[:-l]
+        meat += (1.0 - l / (lag + 1.0)) * (c + c.T)
+    se = np.sqrt(np.maximum(np.diag(gi @ meat @ gi), 1e-300))
+    out, i = [], 0
+    for _, _, off in vehicles:
+        m = len(off)
+        out.append(w[i:i + m] / se[i:i + m])
+        i += m
+    return out
 
 
 # ====================================================================== the checks

@@ -312,8 +312,8 @@ def _geometry_step(event_record, detection, lines, settings, problem=None):
         if checked is not None:
             vehicles, estimate, flagged = checked
             rows = _rows_from(estimate, vehicles)
-            for i in flagged:
-                rows[i]["warnings"] = tuple(dict.fromkeys(rows[i]["warnings"] + ("geometry_uncertain",)))
+            for i, codes in flagged.items():
+                rows[i]["warnings"] = tuple(dict.fromkeys(rows[i]["warnings"] + codes))
             return rows, vehicles, estimate
     return _rows_from(estimate, vehicles), vehicles, estimate
 
@@ -361,9 +361,9 @@ def _without_axle(v, j: int):
 
 def check_geometry(event_record, vehicles, estimate, sigma, lines, problem, options):
     """The default path's check of the detection's geometry (Method I on it, :func:`_geometry_step`):
-    ``(vehicles, estimate, flagged)`` (``flagged`` the indices of the vehicles to flag
-    ``geometry_uncertain``) when the record asks for another geometry, None when the detection's
-    stands.
+    ``(vehicles, estimate, flagged)`` (``flagged``: vehicle index -> the codes of
+    :data:`bwim.trust.WEIGH_CODES` to add to its row) when the record asks for another geometry or
+    a flag, None when the detection's stands.
 
     1. **Speed and entry.**  For each vehicle, Method I's unconstrained weighted fit of the whole
        event with its speed and entry time moved (:func:`bwim.trust.geometry_offset`; the others
@@ -379,10 +379,22 @@ def check_geometry(event_record, vehicles, estimate, sigma, lines, problem, opti
        (:func:`_bic`, its ``criterion_penalty``; the axle's weight is one unknown fewer).  Where
        the axle is needed (a light axle the record supports, e.g. an empty trailer's) the vehicle
        keeps it, unflagged.
+    3. **Axles the record cannot separate.**  Each axle's t-value, its weight over its standard
+       error with the residual's own autocorrelation (:func:`bwim.trust.axle_t_values`): while a
+       vehicle of three or more axles has one below :data:`bwim.trust.AXLE_DROP_T`, its least
+       significant axle is dropped (all vehicles' t-values recomputed); a vehicle of three or more
+       axles left with one below :data:`bwim.trust.AXLE_COUNT_T`, or left with three or more
+       after a drop (its other axles were found with the spurious one), or with a light axle (as
+       in step 2) whose t-value is below :data:`bwim.trust.LIGHT_AXLE_T`, is flagged
+       ``axle_count_uncertain``.  Measured on the one-hour benchmark record: the static BIC keeps
+       extra axles in two-axle trucks at 25-30 m/s (they fit the dynamic loads; its sample count
+       treats the correlated residual as white), whose t-values are 0.6-4.5 in 36 of 42 cases; the
+       real tandems of three-axle trucks (1.2-1.3 m) 4.7 and more, of 3S2 tridems 2.2-6.
     """
     from bwim.api import identify
     from bwim.influence import resolve
-    from bwim.trust import GEOMETRY_RESIDUAL_RATIO, LIGHT_AXLE_FRACTION, geometry_offset
+    from bwim.trust import (AXLE_COUNT_T, AXLE_DROP_T, GEOMETRY_RESIDUAL_RATIO, LIGHT_AXLE_FRACTION,
+                            LIGHT_AXLE_T, axle_t_values, geometry_offset)
 
     il = resolve(problem, lines)
     vehicles = list(vehicles)
@@ -413,9 +425,36 @@ def check_geometry(event_record, vehicles, estimate, sigma, lines, problem, opti
         if _bic(e2, m, q - 1) <= _bic(e1, m, q):          # as well without it: the axle was spurious
             vehicles, estimate, dropped = trial, est2, True
             flagged.discard(i)
-    if not (moved or flagged or dropped):
+    split = set()
+    while True:
+        tv = axle_t_values(event_record.t, event_record.measured_moments, sigma, il, _offsets(vehicles))
+        worst = min(((float(np.min(x)), i, int(np.argmin(x))) for i, x in enumerate(tv) if x.size >= 3),
+                    default=None)
+        if worst is None or not worst[0] < AXLE_DROP_T:
+            break
+        vehicles[worst[1]] = _without_axle(vehicles[worst[1]], worst[2])
+        split.add(worst[1])
+    if split:
+        estimate = identify(event_problem(problem, vehicles), event_record, method="static", **options)
+    # still three or more axles after a drop: the others were found with the spurious one
+    uncertain = {i for i, x in enumerate(tv) if x.size >= 3 and (np.min(x) < AXLE_COUNT_T or i in split)}
+    weights = _split(np.asarray(estimate.axle_weights, dtype=float), vehicles)
+    for i, x in enumerate(tv):                  # a light axle step 2 kept, barely significant
+        w = np.asarray(weights[i])
+        if x.size >= 3 and any(w[j] < LIGHT_AXLE_FRACTION * min(w[k] for k in (j - 1, j + 1) if 0 <= k < w.size)
+                               and x[j] < LIGHT_AXLE_T for j in range(w.size)):
+            uncertain.add(i)
+    if not (moved or flagged or dropped or split or uncertain):
         return None
-    return vehicles, estimate, flagged
+    codes = {i: ("geometry_uncertain",) for i in flagged}
+    for i in uncertain:
+        codes[i] = codes.get(i, ()) + ("axle_count_uncertain",)
+    return vehicles, estimate, codes
+
+
+def _offsets(vehicles):
+    """``(entry_time, speed, axle_offsets)`` of each detected vehicle."""
+    return [(u.entry_time_s, u.speed_m_s, np.concatenate([[0.0], np.cumsum(u.spacings_m)])) for u in vehicles]
 
 
 def weigh_event(task: dict) -> dict:
@@ -449,12 +488,13 @@ def weigh_event(task: dict) -> dict:
         from bwim.api import identify
 
         try:
-            uncertain = ["geometry_uncertain" in r["warnings"] for r in rows]   # the geometry's flag stays
+            from bwim.trust import WEIGH_CODES
+
+            kept = [tuple(c for c in r["warnings"] if c in WEIGH_CODES) for r in rows]   # the geometry's flags stay
             estimate = identify(event_problem(problem, vehicles), rec, method=method, **task["options"])
             rows = _rows_from(estimate, vehicles)
-            for r, u in zip(rows, uncertain):
-                if u:
-                    r["warnings"] = tuple(dict.fromkeys(r["warnings"] + ("geometry_uncertain",)))
+            for r, k in zip(rows, kept):
+                r["warnings"] = tuple(dict.fromkeys(r["warnings"] + k))
         except ValueError as exc:
             rows, estimate = _failed_rows(vehicles, "weigh_failed"), str(exc)
     t3 = time.perf_counter()
