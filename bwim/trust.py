@@ -118,18 +118,21 @@ AXLE_HAC_BANDWIDTH = 2.0
 AXLE_DROP_T = 3.0
 """An axle of a vehicle of three or more axles whose t-value (:func:`axle_t_values`) is below this
 is dropped by :func:`bwim.weighing.check_geometry`: its weight is not distinguishable from zero
-at three standard errors of the residual as it is (measured on the one-hour benchmark record: 29
-of the 42 two-axle trucks detected with 3-5 axles have such an axle; of the real axles of the
-three-axle and 3S2 trucks of a mixed record, ``--mix 0.6 --seed 7``, one tridem axle of 75)."""
+at three standard errors of the residual as it is (measured on the one-hour benchmark record: 28
+of the 42 two-axle trucks detected with 3-5 axles have such an axle, 15 of them are counted
+right after the drops; on a mixed record, ``scripts/make_traffic_record.py --minutes 15 --mix 0.6
+--seed 7``, none of the 27 right counts of its 50 three-axle and 3S2 trucks is lost)."""
 
 AXLE_COUNT_T = 5.0
 """A vehicle of three or more axles left with an axle whose t-value is below this is flagged
 ``axle_count_uncertain`` (:data:`WEIGH_CODES`)."""
 
-LIGHT_AXLE_T = 10.0
+LIGHT_AXLE_T = 12.0
 """... and one with a light axle (:data:`LIGHT_AXLE_FRACTION` of its lighter neighbour's) whose
-t-value is below this (measured on the one-hour record: five two-axle trucks at 25-30 m/s detected
-with a light middle axle, 22-28 kN between two of 50-99 kN, t 5-9)."""
+t-value is below this (measured on the one-hour record: six two-axle trucks at 22-30 m/s detected
+with a light middle axle, 16-28 kN between two of 38-99 kN, t 3.8-10.0, five of them above
+:data:`AXLE_COUNT_T`; 12 leaves a margin above the largest.  The light front axles of 3S2 trucks,
+t 4-9, are flagged too)."""
 
 GEOMETRY_SCAN_SAMPLES = 400
 """:func:`geometry_offset` decimates the event to at most this many samples."""

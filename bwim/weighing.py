@@ -382,14 +382,16 @@ def check_geometry(event_record, vehicles, estimate, sigma, lines, problem, opti
     3. **Axles the record cannot separate.**  Each axle's t-value, its weight over its standard
        error with the residual's own autocorrelation (:func:`bwim.trust.axle_t_values`): while a
        vehicle of three or more axles has one below :data:`bwim.trust.AXLE_DROP_T`, its least
-       significant axle is dropped (all vehicles' t-values recomputed); a vehicle of three or more
-       axles left with one below :data:`bwim.trust.AXLE_COUNT_T`, or left with three or more
-       after a drop (its other axles were found with the spurious one), or with a light axle (as
+       significant axle is dropped (all vehicles' t-values recomputed), and the drops stand
+       where they leave two axles that both reach :data:`bwim.trust.AXLE_COUNT_T`; else the
+       detection's axles come back, flagged (three or more left: the others were found with the
+       spurious one; a real tridem the record cannot resolve keeps its count).  A vehicle of three
+       or more axles with an axle below :data:`bwim.trust.AXLE_COUNT_T`, or with a light axle (as
        in step 2) whose t-value is below :data:`bwim.trust.LIGHT_AXLE_T`, is flagged
        ``axle_count_uncertain``.  Measured on the one-hour benchmark record: the static BIC keeps
        extra axles in two-axle trucks at 25-30 m/s (they fit the dynamic loads; its sample count
        treats the correlated residual as white), whose t-values are 0.6-4.5 in 36 of 42 cases; the
-       real tandems of three-axle trucks (1.2-1.3 m) 4.7 and more, of 3S2 tridems 2.2-6.
+       real tandems of three-axle trucks (1.2-1.3 m) 4.7 and more, of 3S2 tridems 2.2-6.5.
     """
     from bwim.api import identify
     from bwim.influence import resolve
@@ -425,7 +427,7 @@ def check_geometry(event_record, vehicles, estimate, sigma, lines, problem, opti
         if _bic(e2, m, q - 1) <= _bic(e1, m, q):          # as well without it: the axle was spurious
             vehicles, estimate, dropped = trial, est2, True
             flagged.discard(i)
-    split = set()
+    split, original = set(), list(vehicles)
     while True:
         tv = axle_t_values(event_record.t, event_record.measured_moments, sigma, il, _offsets(vehicles))
         worst = min(((float(np.min(x)), i, int(np.argmin(x))) for i, x in enumerate(tv) if x.size >= 3),
@@ -435,8 +437,17 @@ def check_geometry(event_record, vehicles, estimate, sigma, lines, problem, opti
         vehicles[worst[1]] = _without_axle(vehicles[worst[1]], worst[2])
         split.add(worst[1])
     if split:
-        estimate = identify(event_problem(problem, vehicles), event_record, method="static", **options)
-    # still three or more axles after a drop: the others were found with the spurious one
+        # a drop stands where it leaves a two-axle vehicle the record supports; else the detection's
+        # axles come back, flagged (a real group with a member the record cannot resolve keeps its count)
+        back = {i for i in split if vehicles[i].axles >= 3 or not np.min(tv[i]) >= AXLE_COUNT_T}
+        for i in back:
+            vehicles[i] = original[i]
+        if back:
+            tv = axle_t_values(event_record.t, event_record.measured_moments, sigma, il, _offsets(vehicles))
+        if split - back:
+            estimate = identify(event_problem(problem, vehicles), event_record, method="static", **options)
+            dropped = True
+        split = back
     uncertain = {i for i, x in enumerate(tv) if x.size >= 3 and (np.min(x) < AXLE_COUNT_T or i in split)}
     weights = _split(np.asarray(estimate.axle_weights, dtype=float), vehicles)
     for i, x in enumerate(tv):                  # a light axle step 2 kept, barely significant

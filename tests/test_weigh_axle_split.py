@@ -66,7 +66,7 @@ def test_an_extra_axle_the_record_does_not_need_is_dropped(monkeypatch):
     w = (60e3, 90e3)
     rec, sigma, _ = event(27.0, (4.26,), w)
     det = detected(27.0, T0, (2.1, 2.16), (55e3, 15e3, 85e3), sigma)      # an extra middle axle
-    monkeypatch.setattr(trust, "LIGHT_AXLE_FRACTION", -np.inf)        # step 2 off: the new rule alone
+    monkeypatch.setattr(trust, "LIGHT_AXLE_FRACTION", -1.0)          # step 2 off (weights >= 0): the new rule alone
     monkeypatch.setattr(trust, "AXLE_DROP_T", -np.inf)
     unchecked = weigh(rec, det, sigma)
     assert unchecked["axles"] == 3 and "axle_count_uncertain" in unchecked["warnings"]   # kept, flagged
