@@ -241,7 +241,8 @@ weighed by Method I on it) or "nlp" (the joint geometry-and-weight NLP,
 Why the detection is the default, measured on the one-hour record of ``scripts/benchmark_weigh.py``
 (384 two-axle trucks, 2 processes): detection 79 s, peak memory 0.62 GB, gross weight COST 323
 A(5) (std 1.19 %), 332 of 379 axle counts right, 7 vehicles flagged (with the geometry check,
-:func:`check_geometry`: std 0.79 %, 336 counts right, no vehicle more than 5 % off unflagged); the NLP 266 s, 1.46 GB (its
+:func:`check_geometry`: std 0.79 %, 336 counts right, no vehicle more than 5 % off unflagged; with
+its axle test, step 3: 351 counts right, no wrong count unflagged); the NLP 266 s, 1.46 GB (its
 cached solvers), 359 counts right but gross B+(7) (std 2.52 %, max 32 %): where the detection
 joins two close vehicles into one, the NLP's axle-count choice fits one vehicle and drops the
 other's axles unflagged (its relative residual, 0.10 median on clean fits of rough roads, does not
