@@ -253,6 +253,43 @@ def _hl(structure: LFMStructure) -> np.ndarray:
     return Hl
 
 
+def _bridge_transition(modal: bool, nb: int):
+    """The bridge's transition as an input of the step: (the symbol, F); modal F is four diagonal blocks."""
+    if modal:
+        Fb = ca.SX.sym("Fblocks", nb // 2, 4)
+        return Fb, ca.blockcat([[ca.diag(Fb[:, 0]), ca.diag(Fb[:, 1])], [ca.diag(Fb[:, 2]), ca.diag(Fb[:, 3])]])
+    Fb = ca.SX.sym("F", nb, nb)
+    return Fb, Fb
+
+
+def _measurement_update(x, P, C, z, R, tri, n):
+    """One Kalman measurement update in SX: (log-likelihood of z, x_filtered, P_filtered).
+
+    ``S = C P C^T + diag(R)`` by an unrolled Cholesky factor L, then forward substitution with L
+    (``W = L^-1 C P``, ``y = L^-1 e``): ``ll = -sum log L_ii - y^T y / 2 - k log(2 pi) / 2``,
+    ``x_f = x + W^T y``, ``P_f = P - W^T W`` (its lower half, ``tri``)."""
+    k = C.shape[0]
+    CP = ca.mtimes(C, P)
+    S = ca.mtimes(CP, C.T) + ca.diag(R)
+    L = _chol(S, k)
+    e = z - ca.mtimes(C, x)
+    Wr, yr = [], []
+    for i in range(k):
+        w_i = CP[i, :]
+        y_i = e[i]
+        for r in range(i):
+            w_i = w_i - L[i][r] * Wr[r]
+            y_i = y_i - L[i][r] * yr[r]
+        Wr.append(w_i / L[i][i])
+        yr.append(y_i / L[i][i])
+    W = ca.vertcat(*Wr)
+    y = ca.vertcat(*yr)
+    ll = -sum(ca.log(L[i][i]) for i in range(k)) - 0.5 * ca.dot(y, y) - 0.5 * k * math.log(2 * math.pi)
+    xf = x + ca.mtimes(W.T, y)
+    Pf = _symmetric({(i, j): P[i, j] - ca.dot(W[:, i], W[:, j]) for i, j in tri}, n)
+    return ll, xf, Pf
+
+
 def _chol(S, k):
     L = [[0] * k for _ in range(k)]
     for i in range(k):
@@ -300,33 +337,9 @@ def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function
     # coupled: the axles' process noises are correlated, so Qdyn is the whole (a m, a m) block
     Qd = ca.SX.sym("Qdyn", a * m, a * m) if structure.coupled else ca.SX.sym("Qdyn", m, a * m)
     R = ca.SX.sym("R", k)
-    if modal:
-        Fb = ca.SX.sym("Fblocks", nb // 2, 4)
-        F = ca.blockcat([[ca.diag(Fb[:, 0]), ca.diag(Fb[:, 1])], [ca.diag(Fb[:, 2]), ca.diag(Fb[:, 3])]])
-    else:
-        Fb = ca.SX.sym("F", nb, nb)
-        F = Fb
+    Fb, F = _bridge_transition(modal, nb)
     Q = ca.SX.sym("Q", k, nb)
-    C = ca.horzcat(Q, ca.mtimes(D, Hl))
-    CP = ca.mtimes(C, P)
-    S = ca.mtimes(CP, C.T) + ca.diag(R)
-    L = _chol(S, k)
-    e = z - ca.mtimes(C, x)
-    # forward substitution with L: W = L^-1 C P, y = L^-1 e
-    Wr, yr = [], []
-    for i in range(k):
-        w_i = CP[i, :]
-        y_i = e[i]
-        for r in range(i):
-            w_i = w_i - L[i][r] * Wr[r]
-            y_i = y_i - L[i][r] * yr[r]
-        Wr.append(w_i / L[i][i])
-        yr.append(y_i / L[i][i])
-    W = ca.vertcat(*Wr)
-    y = ca.vertcat(*yr)
-    ll = -sum(ca.log(L[i][i]) for i in range(k)) - 0.5 * ca.dot(y, y) - 0.5 * k * math.log(2 * math.pi)
-    xf = x + ca.mtimes(W.T, y)
-    Pf = _symmetric({(i, j): P[i, j] - ca.dot(W[:, i], W[:, j]) for i, j in tri}, n)
+    ll, xf, Pf = _measurement_update(x, P, ca.horzcat(Q, ca.mtimes(D, Hl)), z, R, tri, n)
     # the transition: bridge [F, G Hl], weights constant, each axle's components block-diagonal
     blocks = [ca.SX.eye(a)]
     qblocks = [ca.SX.zeros(a, a)]
@@ -419,32 +432,9 @@ def _delayed_step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.
     D = ca.SX.sym("D", k, a)
     z = ca.SX.sym("z", k)
     R = ca.SX.sym("R", k)
-    if modal:
-        Fb = ca.SX.sym("Fblocks", nb // 2, 4)
-        F = ca.blockcat([[ca.diag(Fb[:, 0]), ca.diag(Fb[:, 1])], [ca.diag(Fb[:, 2]), ca.diag(Fb[:, 3])]])
-    else:
-        Fb = ca.SX.sym("F", nb, nb)
-        F = Fb
+    Fb, F = _bridge_transition(modal, nb)
     Q = ca.SX.sym("Q", k, nb)
-    C = ca.horzcat(Q, ca.mtimes(D, Hl))
-    CP = ca.mtimes(C, P)
-    S = ca.mtimes(CP, C.T) + ca.diag(R)
-    L = _chol(S, k)
-    e = z - ca.mtimes(C, x)
-    Wr, yr = [], []
-    for i in range(k):
-        w_i = CP[i, :]
-        y_i = e[i]
-        for r in range(i):
-            w_i = w_i - L[i][r] * Wr[r]
-            y_i = y_i - L[i][r] * yr[r]
-        Wr.append(w_i / L[i][i])
-        yr.append(y_i / L[i][i])
-    W = ca.vertcat(*Wr)
-    y = ca.vertcat(*yr)
-    ll = -sum(ca.log(L[i][i]) for i in range(k)) - 0.5 * ca.dot(y, y) - 0.5 * k * math.log(2 * math.pi)
-    xf = x + ca.mtimes(W.T, y)
-    Pf = _symmetric({(i, j): P[i, j] - ca.dot(W[:, i], W[:, j]) for i, j in tri}, n)
+    ll, xf, Pf = _measurement_update(x, P, ca.horzcat(Q, ca.mtimes(D, Hl)), z, R, tri, n)
     A = ca.blockcat([[F, ca.mtimes(G, Hl)], [ca.SX.zeros(a + nd, nb), ca.diagcat(ca.SX.eye(a), Ad)]])
     Qp = ca.diagcat(ca.SX.zeros(nb + a, nb + a), Qd)
     xn = ca.mtimes(A, xf)
