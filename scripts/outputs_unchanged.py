@@ -1,5 +1,6 @@
-"""Every bundled problem through ``bwim simulate`` and every applicable ``bwim identify`` method,
-and ``bwim calibrate`` on the bundled runs: record the outputs, or compare them with a record.
+"""Every bundled problem through ``bwim simulate`` and every applicable ``bwim identify`` method
+(the latent force model included), ``bwim calibrate`` on the bundled runs and ``bwim weigh`` on the
+bundled traffic record: record the outputs, or compare them with a record.
 
 A refactoring must leave the numbers alone.  Run once before it and once after::
 
@@ -37,9 +38,9 @@ MEASURED = {
     "static_5axle.toml": ("data/five_axle_record.csv", []),
 }
 STATIC_ONLY = {"static_3axle.toml", "static_5axle.toml", "event_two_trucks.toml"}
-SKIP = {"study_grid.toml", "study_population.toml", "weigh.toml"}   # weigh.toml: bwim weigh, no simulation
+SKIP = {"study_grid.toml", "study_population.toml", "weigh.toml"}   # weigh.toml: the bundled record's bwim weigh
 SIMULATE_ONLY = {"traffic.toml"}    # a record of many vehicles: simulated, not identified
-METHODS = ("static", "dp", "dp-usc", "mhe")
+METHODS = ("static", "dp", "dp-usc", "mhe", "lfm")
 
 
 def _runs():
@@ -67,6 +68,9 @@ def _runs():
     cal = PROBLEMS / "calibration"
     yield "calibration", ["calibrate", str(cal / "partly_fixed.toml"), "--runs", str(cal / "runs.toml"),
                           "--out", "{out}/calibration"]
+    traffic = PROBLEMS / "data" / "traffic"
+    yield "weigh", ["weigh", str(PROBLEMS / "weigh.toml"), "--measurements", str(traffic / "measurements.csv"),
+                    "--truth", str(traffic / "vehicles.csv"), "--out", "{out}/weigh"]
 
 
 def run_all(out: Path) -> None:
@@ -84,8 +88,9 @@ PATH_KEYS = ("problem", "source", "measurements", "influence_lines", "influence_
 
 
 def _is_time_key(key: str) -> bool:
-    """Wall times and what is made of them (a real-time factor), which no two runs share."""
-    return "time" in key or "wall" in key
+    """Wall times and what is made of them (a real-time factor), which no two runs share; ``events_s``
+    is the time ``bwim weigh`` took to find a file's events."""
+    return "time" in key or "wall" in key or key == "events_s"
 
 
 PERCENT_OF_TRUTH = 100.0
@@ -166,15 +171,17 @@ def _diff_csv(a: Path, b: Path) -> list[str]:
         return [f"header {ra[0]} -> {rb[0]}"]
     if len(ra) != len(rb):
         return [f"rows {len(ra)} -> {len(rb)}"]
-    texts = [f"row {i + 1} column {ra[0][c]!r}: {u!r} -> {v!r}"
-             for i, (row_a, row_b) in enumerate(zip(ra[1:], rb[1:]))
-             for c, (u, v) in enumerate(zip(row_a, row_b)) if _number(u) is None and u != v]
+    texts, fa, fb = [], [], []
+    for i, (row_a, row_b) in enumerate(zip(ra[1:], rb[1:])):
+        na, nb = [_number(u) for u in row_a], [_number(v) for v in row_b]
+        for c, (u, v) in enumerate(zip(row_a, row_b)):
+            if (na[c] is None or nb[c] is None) and u != v:
+                texts.append(f"row {i + 1} column {ra[0][c]!r}: {u!r} -> {v!r}")
+        # equal text cells (a warnings column) take no part in the numbers' comparison
+        fa.append([math.nan if x is None else x for x in na])
+        fb.append([math.nan if x is None else x for x in nb])
     if texts:
         return texts
-    fa = [[_number(u) for u in row] for row in ra[1:]]
-    fb = [[_number(v) for v in row] for row in rb[1:]]
-    if any(u is None for row in fa + fb for u in row):
-        return ["a text cell became a number or the other way round"]
     worst = 0.0
     for c in range(len(ra[0])):
         col_a, col_b = [row[c] for row in fa], [row[c] for row in fb]
