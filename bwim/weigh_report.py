@@ -161,6 +161,14 @@ def write_report(out, log, run=None, truth=None, plot: bool = True) -> tuple:
                       "|---|---|---|---|---|"]
             lines += [f"| {CRITERION_NAMES[c]} | {r.n} | {r.mean:+.2f} | {r.std:.2f} | {r.cls} |"
                       for c, r in cls.items()]
+            clean = [(r, v) for r, v in pairs if not r.warnings]
+            if len(clean) < len(pairs):
+                # what the flags are for: the rows a user may take as they stand
+                cls_clean = classes(pair_errors(clean))
+                lines += ["", f"The same for the {len(clean)} unflagged vehicles of the {len(pairs)} matched:", "",
+                          "| criterion | n | mean [%] | std [%] | class |", "|---|---|---|---|---|"]
+                lines += [f"| {CRITERION_NAMES[c]} | {r.n} | {r.mean:+.2f} | {r.std:.2f} | {r.cls} |"
+                          for c, r in cls_clean.items()]
             lines += ["", definition_markdown(), ""]
     path = write_text(out / "report.md", "\n".join(lines) + "\n")
     return path, {c: r.cls for c, r in cls.items()}

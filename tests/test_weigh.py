@@ -276,3 +276,27 @@ def test_a_long_record_or_several_files_use_worker_processes_by_default(tmp_path
         fh.truncate(LARGE_RECORD_BYTES + 1)
     assert default_processes([small]) == 0
     assert default_processes([large]) == default_processes([small, small]) == (os.cpu_count() or 1)
+
+
+def test_the_report_classes_the_unflagged_vehicles_alone(tmp_path):
+    """The report's second COST 323 table holds only the unflagged vehicles: a flagged vehicle 30 %
+    heavy puts the gross class of all vehicles below A(5) but not that of the unflagged ones."""
+    from bwim.traffic import TrafficVehicle
+    from bwim.weigh_report import write_report
+    from bwim.weighing import TrafficLog, WeighedVehicle
+
+    truth, rows = [], []
+    rng = np.random.default_rng(5)
+    for i in range(12):
+        w = (60e3 + 1e3 * i, 90e3)
+        truth.append(TrafficVehicle(vehicle=i + 1, entry_time=10.0 * i, speed=20.0, axle_weights=w, spacings=(4.2,)))
+        f = 1.30 if i == 3 else 1.0 + 0.005 * rng.standard_normal()
+        ws = tuple(f * x for x in w)
+        rows.append(WeighedVehicle(vehicle=i + 1, entry_time_s=10.0 * i, speed_m_s=20.0, axles=2,
+                                   gross_weight_N=sum(ws), axle_weights_N=ws, spacings_m=(4.2,),
+                                   warnings=("geometry_uncertain",) if i == 3 else ()))
+    path, cls = write_report(tmp_path, TrafficLog(rows=tuple(rows)), truth=truth, plot=False)
+    text = path.read_text()
+    assert cls["gross"] != "A(5)"
+    unflagged = text.split("The same for the 11 unflagged vehicles of the 12 matched:")[1]
+    assert "| gross weight | 11 |" in unflagged and "| A(5) |" in unflagged.split("| gross weight | 11 |")[1].split("\n")[0]
