@@ -209,6 +209,19 @@ def _split(values, vehicles):
     return out
 
 
+def _row(v, weights, warnings, gross=None, std_weights=None, std_gross=None) -> dict:
+    """One row dict: the geometry of ``v`` (a detected or fitted vehicle), its axle weights [N]
+    (the gross their sum unless given), its codes and, where the method gives them, stds [N]."""
+    weights = tuple(float(x) for x in weights)
+    row = {"entry_time_s": float(v.entry_time_s), "speed_m_s": float(v.speed_m_s), "axles": int(v.axles),
+           "spacings_m": tuple(float(x) for x in v.spacings_m), "axle_weights_N": weights,
+           "gross_weight_N": float(sum(weights) if gross is None else gross), "warnings": tuple(warnings)}
+    if std_weights is not None or std_gross is not None:
+        row["std_axle_weights_N"] = None if std_weights is None else tuple(float(x) for x in std_weights)
+        row["std_gross_weight_N"] = None if std_gross is None else float(std_gross)
+    return row
+
+
 def _rows_from(estimate, vehicles, extra_warnings=()):
     """Per-vehicle row dicts from one estimate of the event's geometry-only problem."""
     codes = tuple(dict.fromkeys(w.code for w in estimate.warnings)) + tuple(extra_warnings)
@@ -219,18 +232,16 @@ def _rows_from(estimate, vehicles, extra_warnings=()):
     stds = _split(np.asarray(std, dtype=float), vehicles) if std is not None else [None] * len(vehicles)
     rows = []
     for v, w, s in zip(vehicles, weights, stds):
-        rows.append({"entry_time_s": float(v.entry_time_s), "speed_m_s": float(v.speed_m_s),
-                     "axles": int(v.axles), "spacings_m": tuple(float(x) for x in v.spacings_m),
-                     "axle_weights_N": w, "gross_weight_N": float(sum(w)), "warnings": codes,
-                     "std_axle_weights_N": s,
-                     "std_gross_weight_N": (None if s is None else float(math.sqrt(sum(x * x for x in s))))})
+        row = _row(v, w, codes, std_weights=s,
+                   std_gross=None if s is None else math.sqrt(sum(x * x for x in s)))
+        row.setdefault("std_axle_weights_N", None)
+        row.setdefault("std_gross_weight_N", None)
+        rows.append(row)
     return rows
 
 
 def _failed_rows(vehicles, code):
-    return [{"entry_time_s": float(v.entry_time_s), "speed_m_s": float(v.speed_m_s), "axles": int(v.axles),
-             "spacings_m": tuple(float(x) for x in v.spacings_m), "axle_weights_N": (math.nan,) * v.axles,
-             "gross_weight_N": math.nan, "warnings": (code,)} for v in vehicles]
+    return [_row(v, (math.nan,) * v.axles, (code,), gross=math.nan) for v in vehicles]
 
 
 GEOMETRIES = ("detection", "nlp")
@@ -256,16 +267,9 @@ def _nlp_rows(fit):
     codes_event = tuple(w.code for w in fit.warnings)
     if not fit.solver.success:
         codes_event += ("solver_failed",)
-    rows = []
-    for v in fit.vehicles:
-        codes = tuple(dict.fromkeys(tuple(w.code for w in v.warnings) + codes_event))
-        rows.append({"entry_time_s": float(v.entry_time_s), "speed_m_s": float(v.speed_m_s),
-                     "axles": int(v.axles), "spacings_m": tuple(float(x) for x in v.spacings_m),
-                     "axle_weights_N": tuple(float(x) for x in v.axle_weights_N),
-                     "gross_weight_N": float(v.gross_weight_N), "warnings": codes,
-                     "std_axle_weights_N": tuple(float(x) for x in v.std_axle_weights_N),
-                     "std_gross_weight_N": float(v.std_gross_weight_N)})
-    return rows
+    return [_row(v, v.axle_weights_N, dict.fromkeys(tuple(w.code for w in v.warnings) + codes_event),
+                 gross=v.gross_weight_N, std_weights=v.std_axle_weights_N, std_gross=v.std_gross_weight_N)
+            for v in fit.vehicles]
 
 
 def _geometry_step(event_record, detection, lines, settings, problem=None):

@@ -59,6 +59,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from bwim.cli import build_parser, main
+from bwim.studies.workers import environment_restored
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -361,16 +362,11 @@ def guarded():
     capped = _address_space() > 0 and (soft == resource.RLIM_INFINITY or soft > cap)
     if capped:
         resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
-    saved = {k: os.environ.get(k) for k in SIZE_LIMITS}
-    os.environ.update(SIZE_LIMITS)
     try:
-        yield
+        with environment_restored(SIZE_LIMITS):
+            os.environ.update(SIZE_LIMITS)
+            yield
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
         if capped:
             resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
         faulthandler.cancel_dump_traceback_later()

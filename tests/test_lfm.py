@@ -13,9 +13,10 @@ import scipy.linalg
 import bwim
 from bwim.estimators import dp as D
 from bwim.estimators.lfm import kernels as KN, likelihood as LK, smoother as KS
-from bwim.estimators.lfm.augmented import augmented_model, log_likelihood_physical
+from bwim.estimators.lfm.augmented import augmented_model
 from bwim.model.statespace import model_for_problem, record_stages
 from bwim.problem import problem_from_dict
+from lfm_checks import assert_gradient_is_central_differences, assert_smoother_is_the_dense_posterior
 
 ROOT = Path(__file__).resolve().parent.parent
 TWO = ROOT / "problems" / "two_moving_forces.toml"
@@ -73,31 +74,15 @@ def test_bandpass_kernel_is_the_rate_of_a_damped_mode_with_no_power_at_zero_freq
 
 @pytest.mark.parametrize("prior", [PRIOR, BANDPASS], ids=["resonant+matern52", "bandpass+resonant"])
 def test_smoother_equals_the_dense_gaussian_posterior(small, prior):
-    PRIOR = prior
     _, rec, h, model, st = small
-    am = augmented_model(st, h, [PRIOR, PRIOR], NOISE, SW, model.moment_scale, 2e4)
+    am = augmented_model(st, h, [prior, prior], NOISE, SW, model.moment_scale, 2e4)
     z = rec.measured_moments
-    f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, z / am.moment_unit, am.x0, am.P0)
-    xs, Ps = KS.smoother(am.A, am.C, f)
-    loads = np.einsum("jan,jn->ja", am.load_rows, xs)[st.active] * am.load_scale
-    var = np.einsum("jan,jnm,jam->ja", am.load_rows, Ps, am.load_rows)[st.active] * am.load_scale**2
     # the same linear-Gaussian problem, dense: Z = Phi P + e, P = w + d, Cov d from the kernel k(tau)
-    Phi = D.stacked_system(st)
     cells = np.argwhere(st.active)
     j, ax = cells[:, 0], cells[:, 1]
-    kv = PRIOR.covariance(np.arange(st.n_stages) * h)
+    kv = prior.covariance(np.arange(st.n_stages) * h)
     Cd = np.where(ax[:, None] == ax[None, :], kv[np.abs(j[:, None] - j[None, :])], 0.0)
-    B = (ax[:, None] == np.arange(2)[None, :]).astype(float)
-    C = SW**2 * B @ B.T + Cd
-    S = Phi @ C @ Phi.T + np.diag(np.tile(NOISE**2, st.n_stages))
-    cho = scipy.linalg.cho_factor(S)
-    zz = z.reshape(-1)
-    mean = C @ Phi.T @ scipy.linalg.cho_solve(cho, zz)
-    cov = C - C @ Phi.T @ scipy.linalg.cho_solve(cho, Phi @ C)
-    ll = -0.5 * (zz @ scipy.linalg.cho_solve(cho, zz) + 2 * np.log(np.diag(cho[0])).sum() + zz.size * np.log(2 * np.pi))
-    assert np.abs(loads - mean).max() <= 1e-8 * np.abs(mean).max()
-    assert np.abs(np.sqrt(var) - np.sqrt(np.diag(cov))).max() <= 1e-8 * np.sqrt(np.diag(cov)).max()
-    assert abs(log_likelihood_physical(f.loglik, am, z.size) - ll) <= 1e-8 * abs(ll)
+    Phi, B, mean = assert_smoother_is_the_dense_posterior(am, st, z, Cd, ax, SW, NOISE)
     # and, the weights' prior being diffuse, DP's dense posterior with a flat prior on them
     flat = D.gaussian_prior_loads(Phi, z, np.tile(NOISE**2, st.n_stages), Cd, B)
     assert np.abs(flat - mean).max() <= 1e-5 * np.abs(mean).max()
@@ -117,11 +102,7 @@ def test_likelihood_graph_equals_the_filter_and_its_gradient_finite_differences(
     p = graph.pack(np.column_stack(st.F_blocks), st.Q / g, st.G, st.D / g, z, SW / L0)
     theta = np.log([5.0, 0.05, 2000 / L0, 15.0, 0.2, 800 / L0] + list(NOISE / (g * L0)))
     assert abs(float(graph.loglik(theta, p)) - f.loglik) <= 1e-9 * abs(f.loglik)
-    grad = np.asarray(graph.gradient(theta, p)).ravel()
-    e = 1e-5
-    fd = np.array([(float(graph.loglik(theta + d, p)) - float(graph.loglik(theta - d, p))) / (2 * e)
-                   for d in np.eye(theta.size) * e])
-    assert np.abs(grad - fd).max() <= 1e-6 * np.abs(grad).max()
+    assert_gradient_is_central_differences(graph, theta, p)
 
 
 def test_the_filter_stays_symmetric_and_positive_over_a_hundred_thousand_samples():
@@ -318,25 +299,10 @@ def test_coupled_prior_smoother_equals_the_dense_posterior_of_its_cross_kernel(s
     _, rec, h, model, st = small
     am = augmented_model(st, h, COUPLED, NOISE, SW, model.moment_scale, 2e4)
     z = rec.measured_moments
-    f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, z / am.moment_unit, am.x0, am.P0)
-    xs, Ps = KS.smoother(am.A, am.C, f)
-    loads = np.einsum("jan,jn->ja", am.load_rows, xs)[st.active] * am.load_scale
-    var = np.einsum("jan,jnm,jam->ja", am.load_rows, Ps, am.load_rows)[st.active] * am.load_scale**2
     Cd, ax = _dense_coupled_covariance(COUPLED, st, h)
     assert np.abs(Cd - Cd.T).max() <= 1e-9 * np.abs(Cd).max()
     assert abs(Cd[ax == 0][:, ax == 1]).max() > 0.1 * np.abs(Cd).max()      # the axles really are coupled
-    Phi = D.stacked_system(st)
-    B = (ax[:, None] == np.arange(2)[None, :]).astype(float)
-    C = SW**2 * B @ B.T + Cd
-    S = Phi @ C @ Phi.T + np.diag(np.tile(NOISE**2, st.n_stages))
-    cho = scipy.linalg.cho_factor(S)
-    zz = z.reshape(-1)
-    mean = C @ Phi.T @ scipy.linalg.cho_solve(cho, zz)
-    cov = C - C @ Phi.T @ scipy.linalg.cho_solve(cho, Phi @ C)
-    ll = -0.5 * (zz @ scipy.linalg.cho_solve(cho, zz) + 2 * np.log(np.diag(cho[0])).sum() + zz.size * np.log(2 * np.pi))
-    assert np.abs(loads - mean).max() <= 1e-8 * np.abs(mean).max()
-    assert np.abs(np.sqrt(var) - np.sqrt(np.diag(cov))).max() <= 1e-8 * np.sqrt(np.diag(cov)).max()
-    assert abs(log_likelihood_physical(f.loglik, am, z.size) - ll) <= 1e-8 * abs(ll)
+    assert_smoother_is_the_dense_posterior(am, st, z, Cd, ax, SW, NOISE)
 
 
 def test_coupled_likelihood_graph_equals_the_filter_and_its_gradient_finite_differences(small):
@@ -354,11 +320,7 @@ def test_coupled_likelihood_graph_equals_the_filter_and_its_gradient_finite_diff
     assert structure.n_theta == len(values) and sg.sum() == 4
     theta = np.where(sg, values, np.log(np.abs(values)))
     assert abs(float(graph.loglik(theta, p)) - f.loglik) <= 1e-9 * abs(f.loglik)
-    grad = np.asarray(graph.gradient(theta, p)).ravel()
-    e = 1e-5
-    fd = np.array([(float(graph.loglik(theta + d, p)) - float(graph.loglik(theta - d, p))) / (2 * e)
-                   for d in np.eye(theta.size) * e])
-    assert np.abs(grad - fd).max() <= 1e-6 * np.abs(grad).max()
+    assert_gradient_is_central_differences(graph, theta, p)
 
 
 def test_coupled_identify_with_signed_gains_is_the_smoother_of_its_prior(small):

@@ -12,12 +12,12 @@ import pytest
 import scipy.linalg
 
 import bwim
-from bwim.estimators import dp as D
 from bwim.estimators.lfm import kernels as KN, likelihood as LK, smoother as KS
-from bwim.estimators.lfm.augmented import augmented_model, log_likelihood_physical
+from bwim.estimators.lfm.augmented import augmented_model
 from bwim.estimators.settings import LFMSettings
 from bwim.model.statespace import model_for_problem, record_stages
 from bwim.problem import problem_from_dict
+from lfm_checks import assert_gradient_is_central_differences, assert_smoother_is_the_dense_posterior
 
 ROOT = Path(__file__).resolve().parent.parent
 TWO = ROOT / "problems" / "two_moving_forces.toml"
@@ -107,25 +107,10 @@ def test_delayed_prior_smoother_equals_the_dense_posterior_of_its_continuous_mod
     _, rec, h, model, st = small
     am = augmented_model(st, h, PRIOR, NOISE, SW, model.moment_scale, 2e4)
     z = rec.measured_moments
-    f = KS.kalman_filter(am.A, am.C, am.Qp, am.R, z / am.moment_unit, am.x0, am.P0)
-    xs, Ps = KS.smoother(am.A, am.C, f)
-    loads = np.einsum("jan,jn->ja", am.load_rows, xs)[st.active] * am.load_scale
-    var = np.einsum("jan,jnm,jam->ja", am.load_rows, Ps, am.load_rows)[st.active] * am.load_scale**2
     Cd, ax = _dense_covariance(PRIOR, st, h)
     assert np.abs(Cd - Cd.T).max() <= 1e-9 * np.abs(Cd).max()
     assert abs(Cd[ax == 0][:, ax == 1]).max() > 0.1 * np.abs(Cd).max()      # the axles really are coupled
-    Phi = D.stacked_system(st)
-    B = (ax[:, None] == np.arange(2)[None, :]).astype(float)
-    C = SW**2 * B @ B.T + Cd
-    S = Phi @ C @ Phi.T + np.diag(np.tile(NOISE**2, st.n_stages))
-    cho = scipy.linalg.cho_factor(S)
-    zz = z.reshape(-1)
-    mean = C @ Phi.T @ scipy.linalg.cho_solve(cho, zz)
-    cov = C - C @ Phi.T @ scipy.linalg.cho_solve(cho, Phi @ C)
-    ll = -0.5 * (zz @ scipy.linalg.cho_solve(cho, zz) + 2 * np.log(np.diag(cho[0])).sum() + zz.size * np.log(2 * np.pi))
-    assert np.abs(loads - mean).max() <= 1e-8 * np.abs(mean).max()
-    assert np.abs(np.sqrt(var) - np.sqrt(np.diag(cov))).max() <= 1e-8 * np.sqrt(np.diag(cov)).max()
-    assert abs(log_likelihood_physical(f.loglik, am, z.size) - ll) <= 1e-8 * abs(ll)
+    assert_smoother_is_the_dense_posterior(am, st, z, Cd, ax, SW, NOISE)
 
 
 def test_a_band_pass_road_component_loads_axle_1_as_the_band_pass_kernel():
@@ -161,11 +146,7 @@ def test_delayed_likelihood_graph_equals_the_filter_and_its_gradient_finite_diff
     values = np.asarray(HYP) * scale
     theta = np.where(sg, values / structure.signed_unit, np.log(np.abs(values)))
     assert abs(float(graph.loglik(theta, p)) - f.loglik) <= 1e-9 * abs(f.loglik)
-    grad = np.asarray(graph.gradient(theta, p)).ravel()
-    e = 1e-5
-    fd = np.array([(float(graph.loglik(theta + d, p)) - float(graph.loglik(theta - d, p))) / (2 * e)
-                   for d in np.eye(theta.size) * e])
-    assert np.abs(grad - fd).max() <= 1e-6 * np.abs(grad).max()
+    assert_gradient_is_central_differences(graph, theta, p)
 
 
 def test_delayed_identify_takes_the_delay_from_the_geometry_and_is_the_smoother_of_its_prior(small):

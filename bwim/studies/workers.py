@@ -152,12 +152,10 @@ BLAS_THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THR
 
 
 @contextmanager
-def _one_blas_thread_per_worker():
-    """One BLAS thread a worker unless the environment says otherwise (the workers fill the
-    cores; spawned workers read these at start), the parent's environment restored after."""
-    saved = {k: os.environ.get(k) for k in BLAS_THREAD_VARIABLES}
-    for k in saved:
-        os.environ.setdefault(k, "1")
+def environment_restored(names):
+    """Run the block, then give the environment variables ``names`` back the values (or the
+    absence) they had before it, whatever the block set."""
+    saved = {k: os.environ.get(k) for k in names}
     try:
         yield
     finally:
@@ -166,6 +164,16 @@ def _one_blas_thread_per_worker():
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+@contextmanager
+def _one_blas_thread_per_worker():
+    """One BLAS thread a worker unless the environment says otherwise (the workers fill the
+    cores; spawned workers read these at start), the parent's environment restored after."""
+    with environment_restored(BLAS_THREAD_VARIABLES):
+        for k in BLAS_THREAD_VARIABLES:
+            os.environ.setdefault(k, "1")
+        yield
 
 
 def _run_in_processes(fn, tasks, n: int, on_result, describe) -> None:

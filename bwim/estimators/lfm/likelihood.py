@@ -253,6 +253,27 @@ def _hl(structure: LFMStructure) -> np.ndarray:
     return Hl
 
 
+def _step_inputs(n: int, nb: int, a: int, k: int, modal: bool, tri):
+    """The filter step's common symbols: the state x (n), P's lower half Pv and the symmetric P, the
+    bridge's G_j (nb, a), D_j (k, a), the moments z_j (k), the noise variances R (k), the
+    transition's symbol and F (:func:`_bridge_transition`) and the output matrix Q (k, nb)."""
+    x = ca.SX.sym("x", n)
+    Pv = ca.SX.sym("P", len(tri))
+    P = _symmetric({ij: Pv[t] for t, ij in enumerate(tri)}, n)
+    G = ca.SX.sym("G", nb, a)
+    D = ca.SX.sym("D", k, a)
+    z = ca.SX.sym("z", k)
+    R = ca.SX.sym("R", k)
+    Fb, F = _bridge_transition(modal, nb)
+    return x, Pv, P, G, D, z, R, Fb, F, ca.SX.sym("Q", k, nb)
+
+
+def _time_update(A, Qp, xf, Pf, tri):
+    """The prediction ``x+ = A x_f``, ``P+ = A P_f A^T + Qp`` (its lower half, ``tri``)."""
+    M = ca.mtimes(Pf, A.T)
+    return ca.mtimes(A, xf), ca.vertcat(*[ca.mtimes(A[i, :], M[:, j]) + Qp[i, j] for i, j in tri])
+
+
 def _bridge_transition(modal: bool, nb: int):
     """The bridge's transition as an input of the step: (the symbol, F); modal F is four diagonal blocks."""
     if modal:
@@ -327,18 +348,10 @@ def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function
     Hl = ca.DM(_hl(structure))
     n = nb + Hl.shape[1]
     tri = _lower(n)
-    x = ca.SX.sym("x", n)
-    Pv = ca.SX.sym("P", len(tri))
-    P = _symmetric({ij: Pv[t] for t, ij in enumerate(tri)}, n)
-    G = ca.SX.sym("G", nb, a)
-    D = ca.SX.sym("D", k, a)
-    z = ca.SX.sym("z", k)
+    x, Pv, P, G, D, z, R, Fb, F, Q = _step_inputs(n, nb, a, k, modal, tri)
     Ad = ca.SX.sym("Adyn", m, a * m)
     # coupled: the axles' process noises are correlated, so Qdyn is the whole (a m, a m) block
     Qd = ca.SX.sym("Qdyn", a * m, a * m) if structure.coupled else ca.SX.sym("Qdyn", m, a * m)
-    R = ca.SX.sym("R", k)
-    Fb, F = _bridge_transition(modal, nb)
-    Q = ca.SX.sym("Q", k, nb)
     ll, xf, Pf = _measurement_update(x, P, ca.horzcat(Q, ca.mtimes(D, Hl)), z, R, tri, n)
     # the transition: bridge [F, G Hl], weights constant, each axle's components block-diagonal
     blocks = [ca.SX.eye(a)]
@@ -354,9 +367,7 @@ def _step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.Function
     A = ca.blockcat([[F, ca.mtimes(G, Hl)], [ca.SX.zeros(Hl.shape[1], nb), Al]])
     Qp = ca.diagcat(ca.SX.zeros(nb + a, nb + a), Qd) if structure.coupled else \
         ca.diagcat(ca.SX.zeros(nb, nb), *qblocks)
-    xn = ca.mtimes(A, xf)
-    M = ca.mtimes(Pf, A.T)
-    Pn = ca.vertcat(*[ca.mtimes(A[i, :], M[:, j]) + Qp[i, j] for i, j in tri])
+    xn, Pn = _time_update(A, Qp, xf, Pf, tri)
     return ca.Function("lfm_filter_step", [x, Pv, G, D, z, Ad, Qd, R, Fb, Q], [xn, Pn, ll])
 
 
@@ -425,21 +436,10 @@ def _delayed_step_function(structure: LFMStructure, nb: int, modal: bool) -> ca.
     Hl = ca.horzcat(ca.SX.eye(a), Hd)
     n = nb + a + nd
     tri = _lower(n)
-    x = ca.SX.sym("x", n)
-    Pv = ca.SX.sym("P", len(tri))
-    P = _symmetric({ij: Pv[t] for t, ij in enumerate(tri)}, n)
-    G = ca.SX.sym("G", nb, a)
-    D = ca.SX.sym("D", k, a)
-    z = ca.SX.sym("z", k)
-    R = ca.SX.sym("R", k)
-    Fb, F = _bridge_transition(modal, nb)
-    Q = ca.SX.sym("Q", k, nb)
+    x, Pv, P, G, D, z, R, Fb, F, Q = _step_inputs(n, nb, a, k, modal, tri)
     ll, xf, Pf = _measurement_update(x, P, ca.horzcat(Q, ca.mtimes(D, Hl)), z, R, tri, n)
     A = ca.blockcat([[F, ca.mtimes(G, Hl)], [ca.SX.zeros(a + nd, nb), ca.diagcat(ca.SX.eye(a), Ad)]])
-    Qp = ca.diagcat(ca.SX.zeros(nb + a, nb + a), Qd)
-    xn = ca.mtimes(A, xf)
-    M = ca.mtimes(Pf, A.T)
-    Pn = ca.vertcat(*[ca.mtimes(A[i, :], M[:, j]) + Qp[i, j] for i, j in tri])
+    xn, Pn = _time_update(A, ca.diagcat(ca.SX.zeros(nb + a, nb + a), Qd), xf, Pf, tri)
     return ca.Function("lfm_filter_step", [x, Pv, G, D, z, Ad, Qd, Hd, R, Fb, Q], [xn, Pn, ll])
 
 
