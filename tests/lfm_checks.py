@@ -40,3 +40,24 @@ def assert_gradient_is_central_differences(graph, theta, p, step: float = 1e-5):
     fd = np.array([(float(graph.loglik(theta + d, p)) - float(graph.loglik(theta - d, p))) / (2 * step)
                    for d in np.eye(theta.size) * step])
     assert np.abs(grad - fd).max() <= 1e-6 * np.abs(grad).max()
+
+
+def small_two_forces():
+    """The two-moving-forces benchmark coarsened for the LFM tests (6 elements, 100 Hz) with its
+    4-mode model: ``(problem, record, h, model, stages)``."""
+    import tomllib
+    from pathlib import Path
+
+    import bwim
+    from bwim.model.statespace import model_for_problem, record_stages
+    from bwim.problem import problem_from_dict
+
+    two = Path(__file__).resolve().parent.parent / "problems" / "two_moving_forces.toml"
+    data = tomllib.loads(two.read_text())
+    data["bridge"]["elements"] = 6
+    data["measurement"]["sampling_rate"] = 100.0
+    problem = problem_from_dict(data, source=two)
+    rec = bwim.simulate(problem)
+    h = rec.t[1] - rec.t[0]
+    model = model_for_problem(problem, h, modes=4)
+    return problem, rec, h, model, record_stages(problem, rec, model)

@@ -2,7 +2,6 @@
 likelihood graph the filter's with an exact gradient, and it runs through bwim.identify and the CLI."""
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +13,8 @@ import bwim
 from bwim.estimators import dp as D
 from bwim.estimators.lfm import kernels as KN, likelihood as LK, smoother as KS
 from bwim.estimators.lfm.augmented import augmented_model
-from bwim.model.statespace import model_for_problem, record_stages
-from bwim.problem import problem_from_dict
-from lfm_checks import assert_gradient_is_central_differences, assert_smoother_is_the_dense_posterior
+from lfm_checks import (assert_gradient_is_central_differences, assert_smoother_is_the_dense_posterior,
+                        small_two_forces)
 
 ROOT = Path(__file__).resolve().parent.parent
 TWO = ROOT / "problems" / "two_moving_forces.toml"
@@ -28,15 +26,7 @@ SW = 1e6
 
 @pytest.fixture(scope="module")
 def small():
-    data = tomllib.loads(TWO.read_text())
-    data["bridge"]["elements"] = 6
-    data["measurement"]["sampling_rate"] = 100.0
-    problem = problem_from_dict(data, source=TWO)
-    rec = bwim.simulate(problem)
-    h = rec.t[1] - rec.t[0]
-    model = model_for_problem(problem, h, modes=4)
-    st = record_stages(problem, rec, model)
-    return problem, rec, h, model, st
+    return small_two_forces()
 
 
 def test_van_loan_by_taylor_equals_scipy_and_the_stationary_identity():

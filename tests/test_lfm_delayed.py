@@ -4,8 +4,6 @@ with an exact gradient) and its run through bwim.identify."""
 from __future__ import annotations
 
 import math
-import tomllib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,12 +13,9 @@ import bwim
 from bwim.estimators.lfm import kernels as KN, likelihood as LK, smoother as KS
 from bwim.estimators.lfm.augmented import augmented_model
 from bwim.estimators.settings import LFMSettings
-from bwim.model.statespace import model_for_problem, record_stages
-from bwim.problem import problem_from_dict
-from lfm_checks import assert_gradient_is_central_differences, assert_smoother_is_the_dense_posterior
+from lfm_checks import (assert_gradient_is_central_differences, assert_smoother_is_the_dense_posterior,
+                        small_two_forces)
 
-ROOT = Path(__file__).resolve().parent.parent
-TWO = ROOT / "problems" / "two_moving_forces.toml"
 NOISE = np.array([3000.0, 4000.0, 3500.0])
 SW = 1e6
 TAU = 0.1                      # the two forces' 4 m at 40 m/s
@@ -38,15 +33,7 @@ HYP_DIRECT = [2.0, 0.2, 1500.0, 1200.0, 150.0, 250.0, 350.0, 0.04, 500.0, 700.0]
 
 @pytest.fixture(scope="module")
 def small():
-    data = tomllib.loads(TWO.read_text())
-    data["bridge"]["elements"] = 6
-    data["measurement"]["sampling_rate"] = 100.0
-    problem = problem_from_dict(data, source=TWO)
-    rec = bwim.simulate(problem)
-    h = rec.t[1] - rec.t[0]
-    model = model_for_problem(problem, h, modes=4)
-    st = record_stages(problem, rec, model)
-    return problem, rec, h, model, st
+    return small_two_forces()
 
 
 def _response(A, B, C, Dm, w):
